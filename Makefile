@@ -1,25 +1,45 @@
 # Two commands a fresh machine with Python 3.11 needs: `make fly` and `make test`.
+#   make fly    installs the runtime only (numpy, numba, pymavlink, click) and flies the
+#               embedded vehicle
+#   make test   adds the test extras (and the analysis extra: matplotlib, scipy) and runs
+#               the suite; SITL tests run when SITL_CTL_ARDUCOPTER / SITL_CTL_PX4 name a build
 PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+RUNTIME := $(VENV)/.installed-runtime
+TESTDEPS := $(VENV)/.installed-test
+# pip's own notes (deprecation, ignored index locations) are not the program's output:
+# errors still show, and a failed install still fails.
+PIP := $(BIN)/python -m pip --disable-pip-version-check -qq
+# MAVProxy, a real GCS peer in the integration tests, without its 3-D map's vtk/opencv
+# (see pyproject.toml's test extra).
+MAVPROXY := MAVProxy>=1.8.70
 
-.PHONY: fly test install clean
+.PHONY: fly test install install-test clean
 
-$(STAMP): pyproject.toml
+$(BIN)/python:
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH (or: make PY=python3 ...)"; exit 1; }
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --upgrade pip >/dev/null
-	$(BIN)/pip install -e '.[test]'
-	touch $(STAMP)
 
-install: $(STAMP)
+$(RUNTIME): pyproject.toml | $(BIN)/python
+	@echo "installing sitl-ctl's runtime into $(VENV) (once; numpy, numba, pymavlink, click)"
+	@$(PIP) install --no-compile -e .
+	@touch $@
+
+$(TESTDEPS): pyproject.toml $(RUNTIME)
+	@echo "installing the test extras into $(VENV) (once; pytest, hypothesis, ahrs, MAVSDK, MAVProxy, matplotlib, scipy)"
+	@$(PIP) install --no-compile -e '.[test]'
+	@$(PIP) install --no-compile --no-deps '$(MAVPROXY)'
+	@touch $@
+
+install: $(RUNTIME)
+install-test: $(TESTDEPS)
 
 # The main job: an embedded flight, no external SITL needed.
-fly: $(STAMP)
-	$(BIN)/sitl-ctl fly
+fly: $(RUNTIME)
+	@$(BIN)/sitl-ctl fly
 
-test: $(STAMP)
+test: $(TESTDEPS)
 	$(BIN)/python -m pytest -q
 
 clean:
