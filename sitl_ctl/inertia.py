@@ -33,6 +33,8 @@ from pathlib import Path
 import click
 import numpy as np
 
+from sitl_ctl.extras import load, require
+
 
 class InertiaError(ValueError):
     """Bad input to the inertia method; the message says what is wrong."""
@@ -272,15 +274,12 @@ def analyse_oscillation(t_s, angle_rad, band_hz: tuple[float, float] = (0.2, 20.
     idx_band = np.flatnonzero(in_band)
     if idx_band.size < 3:
         raise InertiaError(f"record too short: the band {lo_hz}-{hi_hz} Hz holds fewer than 3 spectral bins")
-    from scipy.signal import find_peaks
-
     power = mag**2
     band_power = power[idx_band]
-    peaks, props = find_peaks(band_power, prominence=0.0)
+    peaks, prom = peaks_with_prominence(band_power)
     floor = float(np.median(band_power))
     if peaks.size == 0:
         raise InertiaError(f"no oscillation: the spectrum has no peak between {lo_hz:g} and {hi_hz:g} Hz")
-    prom = props["prominences"]
     # step 4: the first prominent peak (>= 25 % of the largest prominence), not simply the highest
     candidates = peaks[prom >= 0.25 * prom.max()]
     k = int(idx_band[candidates[0]])
@@ -342,11 +341,45 @@ def damping_ratio(x: np.ndarray, dt_s: float, f_hz: float, half_width: float = 0
     return float(sigma / math.hypot(w_d, sigma))
 
 
+def peaks_with_prominence(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Local maxima of ``x`` (a plateau counts once, at its middle; the ends never) and each
+    one's topographic prominence: its height above the higher of the lowest points between it
+    and the nearest higher sample on either side (or the end). The same peaks and numbers as
+    scipy.signal.find_peaks(x, prominence=0) (tested equal), without needing scipy at run time."""
+    x = np.asarray(x, dtype=float)
+    n = x.size
+    peaks = []
+    i = 1
+    while i < n - 1:
+        if x[i - 1] < x[i]:
+            ahead = i + 1
+            while ahead < n - 1 and x[ahead] == x[i]:
+                ahead += 1
+            if x[ahead] < x[i]:
+                peaks.append((i + ahead - 1) // 2)
+                i = ahead
+        i += 1
+    prom = np.empty(len(peaks))
+    for j, p in enumerate(peaks):
+        top = x[p]
+        left_min = top
+        k = p
+        while k >= 0 and x[k] <= top:
+            left_min = min(left_min, x[k])
+            k -= 1
+        right_min = top
+        k = p
+        while k < n and x[k] <= top:
+            right_min = min(right_min, x[k])
+            k += 1
+        prom[j] = top - max(left_min, right_min)
+    return np.asarray(peaks, dtype=np.intp), prom
+
+
 def plot_analysis(res: OscillationAnalysis, out_dir: str | Path, axis: str = "angle",
                   amplitude_limit_deg: float = 10.0) -> list[Path]:
     """The oscillation (like Figs 2.2/2.4/2.6) and its spectrum (Figs 2.3/2.5/2.7) as PNGs."""
-    import matplotlib
-
+    matplotlib = load("matplotlib", "the inertia plot")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -443,6 +476,8 @@ def inertia_cmd(mass_kg: float, arm_m: float, frequency_hz: float | None, csv_pa
         _check_positive("g", g_m_s2)
     except InertiaError as exc:
         raise click.BadParameter(str(exc)) from None
+    if plot_dir:
+        require("matplotlib", "--plot")
     if frequency_hz is not None:
         if plot_dir:
             raise click.UsageError("--plot needs a recorded oscillation (--csv or --tlog)")

@@ -532,7 +532,9 @@ def plot_cmd(log: Path, out_dir: Path | None) -> None:
     data the log lacks are skipped; the PNG paths written are printed, one per line.
     """
     from sitl_ctl import runlog
+    from sitl_ctl.extras import require
 
+    require("matplotlib", "sitl-ctl plot")
     try:
         arrays, meta = runlog.load(log)
     except Exception as exc:  # not an npz, or not ours: a clear message, not a traceback

@@ -255,3 +255,20 @@ def test_cli_no_oscillation_in_file(tmp_path, rng):
     write_csv(tmp_path / "flat.csv", t, 0.2 * DEG * rng.normal(size=t.size))
     r = run("--mass", "0.526", "--arm", "0.1125", "--csv", str(tmp_path / "flat.csv"))
     assert r.exit_code == 1 and "no oscillation" in r.output
+
+
+def test_peaks_and_prominences_equal_scipy_find_peaks():
+    """The run-time peak finder gives scipy's peaks and prominences on noisy spectra,
+    plateaus, flat and monotone records."""
+    from sitl_ctl.inertia import peaks_with_prominence
+
+    find_peaks = pytest.importorskip("scipy.signal").find_peaks
+    gen = np.random.default_rng(7)
+    cases = [gen.standard_normal(n) for n in (3, 10, 257, 2000)]
+    cases += [np.round(gen.standard_normal(300), 1), np.zeros(20), np.arange(20.0), np.arange(20.0)[::-1],
+              np.array([0, 1, 1, 1, 0, 2, 2, 0, 3.0]), np.array([1.0, 2.0])]
+    for x in cases:
+        peaks, props = find_peaks(x, prominence=0.0)
+        ours, prom = peaks_with_prominence(x)
+        assert np.array_equal(ours, peaks)
+        assert np.array_equal(prom, props["prominences"])

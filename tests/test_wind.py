@@ -104,3 +104,20 @@ def test_turbulence_is_the_recursion_it_claims():
         x = a * x + sig * np.sqrt(1 - a * a) * n[k]
         rows.append(x)
     np.testing.assert_allclose(t._w, np.array(rows), atol=1e-14)
+
+
+def test_turbulence_recursion_equals_scipy_lfilter():
+    """The AR(1) loop is the same filter scipy.signal.lfilter runs, to the bit."""
+    lfilter = pytest.importorskip("scipy.signal").lfilter
+    for seed in range(3):
+        t = DrydenTurbulence(duration_s=20.0, rng=np.random.default_rng(seed), airspeed_m_s=3.0)
+        n = t._w.shape[0]
+        sig = np.asarray(t.sigma_ned_m_s)
+        a = np.exp(-3.0 * t.dt_s / np.asarray(t.length_scale_ned_m))
+        b = sig * np.sqrt(1.0 - a * a)
+        noise = np.random.default_rng(seed).standard_normal((n, 3))
+        ref = np.empty((n, 3))
+        ref[0] = sig * noise[0]
+        for i in range(3):
+            ref[1:, i], _ = lfilter([b[i]], [1.0, -a[i]], noise[1:, i], zi=[a[i] * ref[0, i]])
+        assert np.array_equal(ref, t._w)

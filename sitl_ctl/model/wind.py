@@ -16,7 +16,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.signal import lfilter
+
+from sitl_ctl._jit import jit
 
 __all__ = [
     "Gust",
@@ -25,6 +26,14 @@ __all__ = [
     "DrydenTurbulence",
     "WindModel",
 ]
+
+
+@jit
+def _ar1(x: np.ndarray, noise: np.ndarray, a: float, b: float) -> None:
+    """x_k = a x_{k-1} + b n_k for k >= 1, in place from x_0 (the exact discretisation of the
+    first-order Dryden filter over dt)."""
+    for k in range(1, x.shape[0]):
+        x[k] = b * noise[k] + a * x[k - 1]
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,8 +130,8 @@ class DrydenTurbulence:
         noise = self.rng.standard_normal((n, 3))
         w = np.empty((n, 3))
         w[0] = sig * noise[0]  # x_0 drawn from the stationary distribution N(0, sigma^2)
-        for i in range(3):  # x_k = a x_{k-1} + b n_k
-            w[1:, i], _ = lfilter([b[i]], [1.0, -a[i]], noise[1:, i], zi=[a[i] * w[0, i]])
+        for i in range(3):
+            _ar1(w[:, i], noise[:, i], float(a[i]), float(b[i]))
         object.__setattr__(self, "_t", np.arange(n) * self.dt_s)
         object.__setattr__(self, "_w", w)
 

@@ -700,6 +700,10 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
 
       sitl-ctl replay mavproxy.tlog --controller two-step --rate 100 --save replay.npz
     """
+    from sitl_ctl.extras import require
+
+    if plot_dir is not None:
+        require("matplotlib", "--plot")
     overrides = {"controller": controller, "gains": gains, "output": output, "estimator": estimator,
                  "trajectory": trajectory}
     try:

@@ -186,8 +186,14 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
     from sitl_ctl.params import ParamError
     from sitl_ctl.sim.closed_loop import SimConfig, SimError, simulate as run
 
+    from sitl_ctl.extras import require
+
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise click.BadParameter(f"must be > 0 s, got {duration_s}", param_hint="--duration")
+    if plot_dir is not None:
+        require("matplotlib", "--plot")
+    if mode == "continuous" and solver != "rk4":
+        require("scipy", f"--solver {solver}")
     if save_path is not None and save_path.suffix != ".npz":
         raise click.BadParameter(f"{save_path}: the file name must end in .npz", param_hint="--save")
     note = None

@@ -809,7 +809,9 @@ def _run_continuous(config, plant, controller, reference, wind, pilot, log, prog
                     if not np.all(np.isfinite(z)):
                         break
             else:
-                from scipy.integrate import solve_ivp
+                from sitl_ctl.extras import load
+
+                solve_ivp = load("scipy.integrate", f"the {config.continuous_solver} solver").solve_ivp
 
                 pieces = [(t, t + dt_ctl)]
                 if changed is False and t < t_change < t + dt_ctl:  # restart the solver at the jump
