@@ -417,7 +417,8 @@ class _TcpClient(_SocketTransport):
                 last_err = e
                 self.sock.close()
                 if time.monotonic() >= deadline:
-                    raise LinkError(f"tcp:{host}:{port}: cannot connect ({e})") from e
+                    raise LinkError(f"tcp:{host}:{port}: cannot connect within {connect_timeout_s:g} s ({e}): "
+                                    "is the vehicle (SITL) running and listening there?") from e
                 time.sleep(0.1)
         del last_err
         self.sock.setblocking(False)

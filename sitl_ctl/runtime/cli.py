@@ -24,7 +24,14 @@ DEFAULT_CONTROLLER = "two-step"
 
 
 def _status_sink(text: str) -> None:
+    """The live status line (~2 Hz): rewritten in place on a terminal, a line each otherwise."""
     sys.stderr.write("\r\x1b[2K" + text if sys.stderr.isatty() else text + "\n")
+    sys.stderr.flush()
+
+
+def _notice_sink(text: str) -> None:
+    """A line that stays: what the session waits for, that it is alive, why it gave up."""
+    sys.stderr.write(("\r\x1b[2K" if sys.stderr.isatty() else "") + text + "\n")
     sys.stderr.flush()
 
 
@@ -40,7 +47,7 @@ def _fmt(v, unit="", nd=3):
     return f"{v:.{nd}f}{unit}" if isinstance(v, float) else f"{v}{unit}"
 
 
-def print_summary(d: dict) -> None:
+def print_summary(d: dict, err: bool = False) -> None:
     lp = d["loop"]
     lines = [
         f"fly: {d['controller']} ({d['gains'] or 'default gains'}), {d['output']} output, {d['trajectory']}",
@@ -54,15 +61,16 @@ def print_summary(d: dict) -> None:
         f"target {_fmt(lp.get('rate_hz_target'), ' Hz', 0)}  achieved {_fmt(lp.get('rate_hz_achieved'), ' Hz', 1)}"
         f"  jitter p50/p99 {_fmt(lp.get('jitter_p50_ms'), '', 3)}/{_fmt(lp.get('jitter_p99_ms'), ' ms', 3)}"
         f"  overruns {lp.get('overruns')}  latency p99 {_fmt(lp.get('latency_p99_ms'), ' ms', 3)}",
-        f"  logs: {d['tlog']}  {d['controller_log']}",
+        "  logs: " + ("  ".join(p for p in (d["tlog"], d["controller_log"]) if p and Path(p).exists())
+                      or "none written"),
     ]
-    click.echo("\n".join(lines))
+    click.echo("\n".join(lines), err=err)
 
 
 def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gains=None, trajectory="hover",
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
             sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
-            props_off=False, set_mode=None, status=None, vehicle_seed=0, realtime=False, trajectory_kw=None,
+            props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, realtime=False, trajectory_kw=None,
             pilot_sticks=None) -> dict:
     """Run one session and return the JSON summary (the ``fly`` command's engine)."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
@@ -102,14 +110,14 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
                           OutputMode.MOTORS: "STABILIZE"}[mode]
             embedded = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", lockstep=lockstep, rate_hz=rate_hz,
                                                      start_mode=start_mode, seed=vehicle_seed,
-                                                     pilot_sticks=pilot_sticks)).start()
+                                                     pilot_sticks=pilot_sticks)).start(notice=notice)
             connect = embedded.url
             engage_now = True if engage_now is None else engage_now
             set_mode = True if set_mode is None else set_mode
         opts = SessionOptions(url=connect, pipeline=cfg, duration_s=duration_s, log_dir=log_dir, sysid=sysid,
                               engage_now=bool(engage_now), engage_channel=engage_channel, stale_s=stale_s,
                               max_error_m=max_error_m, set_mode=bool(set_mode), props_off_confirmed=props_off,
-                              status=status, realtime=realtime, motors_handover=(mode is OutputMode.MOTORS and embedded is not None))
+                              status=status, notice=notice, realtime=realtime, motors_handover=(mode is OutputMode.MOTORS and embedded is not None))
         if mode is OutputMode.RATES and embedded is not None:
             _set_guid_options(connect)
         result = asyncio.run(Session(opts).run())
@@ -152,7 +160,7 @@ def _set_guid_options(url: str) -> None:
 @click.option("--rate", "rate_hz", type=float, default=100.0, show_default=True, help=f"Loop rate, Hz (<= {MAX_RATE_HZ:g}).")
 @click.option("--duration", "duration_s", type=float, default=20.0, show_default=True, help="Seconds under control.")
 @click.option("--log-dir", type=click.Path(file_okay=False), default=None, help="Default: ./logs/<UTC timestamp>/")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary as JSON.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary as JSON to FILE ('-': stdout).")
 @click.option("--lockstep/--no-lockstep", default=None,
               help="Advance the vehicle only when we answer (embedded vehicle; default there) or run on the wall clock.")
 @click.option("--engage-now", is_flag=True, default=None, help="Engage without the RC switch (SITL; default for the embedded vehicle).")
@@ -197,14 +205,16 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
                     rate_hz=rate_hz, duration_s=duration_s, log_dir=log_dir, lockstep=lockstep,
                     engage_now=engage_now, dry_run=dry_run, sysid=sysid, engage_channel=engage_channel,
                     stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
-                    set_mode=set_mode, status=_status_sink, realtime=realtime, trajectory_kw=trajectory_kw,
+                    set_mode=set_mode, status=_status_sink, notice=_notice_sink, realtime=realtime, trajectory_kw=trajectory_kw,
                     pilot_sticks=pilot_sticks)
     except (ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     if sys.stderr.isatty():
         sys.stderr.write("\n")
-    print_summary(d)
-    if json_path:
+    print_summary(d, err=json_path == "-")  # stdout is the JSON's then
+    if json_path == "-":
+        click.echo(json.dumps(d, indent=2, default=str))
+    elif json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(d, indent=2, default=str))
     if d["end_reason"] in ("preflight_failed", "exception", "nan", "link_lost", "not_engaged"):

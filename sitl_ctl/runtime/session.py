@@ -24,9 +24,11 @@ lost link.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from enum import Enum
@@ -73,6 +75,22 @@ class PreflightError(RuntimeError):
     pass
 
 
+@contextlib.contextmanager
+def _speak_if_slow(notice: Callable[[str], None], text: str, after_s: float = 0.5):
+    """Say ``text`` (and how long it took) only if the block takes longer than ``after_s``:
+    a first run's numba compile speaks, a cached start stays quiet."""
+    t0 = time.monotonic()
+    timer = threading.Timer(after_s, notice, [text + " ..."])
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+        if time.monotonic() - t0 > after_s:
+            notice(f"  done in {time.monotonic() - t0:.1f} s")
+
+
 # ArduCopter custom_mode numbers the output modes may fly in.
 _ARDUCOPTER_MODES = {OutputMode.ANGLES: {0: "STABILIZE", 2: "ALT_HOLD"}, OutputMode.RATES: {20: "GUIDED_NOGPS"},
                      OutputMode.MOTORS: None}
@@ -104,6 +122,8 @@ class SessionOptions:
     motors_handover: bool = False
     lockstep_timeout_s: float = 2.0
     status: Callable[[str], None] | None = None  # live status line sink (~2 Hz)
+    notice: Callable[[str], None] | None = None  # one line per wait: what it waits for, alive, why it gave up
+    notice_every_s: float = 10.0  # a long wait says it is alive this often (wall time)
     realtime: bool = False  # SCHED_FIFO for the control phase (loop.realtime_priority)
     inject_fault: str | None = None  # tests only: "nan" | "exception" at 1 s after engage
 
@@ -262,6 +282,10 @@ class Session:
 
     def _send(self, msg, t_wall_s: float | None = None) -> None:
         self.link.send(msg, t_wall_s)
+
+    def _notice(self, text: str) -> None:
+        if self.opts.notice is not None:
+            self.opts.notice(text)
 
     def _status(self, text: str) -> None:
         if self.opts.status is None:
@@ -485,6 +509,7 @@ class Session:
             self.phase = Phase.CONNECT
             # Built before the first message so that it sees every input a replay will.
             self.pipeline = Pipeline(self.cfg)
+            self._notice(f"connecting to {self.opts.url}; waiting for the vehicle's heartbeat (10 s)")
             self.link = self._open_link()
             reader_fd = self.link.fileno()
             if reader_fd is not None:  # read on arrival: receipt times are true arrival times
@@ -498,6 +523,8 @@ class Session:
                 else:
                     await self.link.wait_heartbeat_async(10.0)
                 self.phase = Phase.PREFLIGHT
+                self._notice(f"vehicle {self.link.vehicle.describe() if self.link.vehicle else '?'}; preflight: "
+                             "type and mode, parameters, stream rates, GPS fix")
                 await self._preflight()
             except (PreflightError, OutputError) as exc:
                 self.stop(EndReason.PREFLIGHT_FAILED, str(exc))
@@ -506,20 +533,27 @@ class Session:
             if self.end_reason is None:
                 self.phase = Phase.WAIT
                 if not self.opts.engage_now:
-                    ok = await self._pace(self.opts.engage_timeout_s, self._switch_high)
+                    ok = await self._wait_for_switch()
                     if not ok:
                         self.stop(EndReason.NOT_ENGAGED, f"engage switch (channel {self.opts.engage_channel}) "
                                                          f"not high within {self.opts.engage_timeout_s:g} s")
             if self.end_reason is None:
                 self.phase = Phase.CONTROL
-                self._warm_up()
+                with _speak_if_slow(self._notice, "compiling the controller and estimator kernels (first run "
+                                                  "after an install; cached afterwards)"):
+                    self._warm_up()
                 if self._servo_restore:
                     await self._set_params({k: 58.0 + int(k[5]) for k in self._servo_restore})
                 with realtime_priority(self.opts.realtime) as rt:
                     self.preflight["realtime"] = rt.active if not rt.error else rt.error
                     await self._control()
         except Exception as exc:  # anything unforeseen still releases and closes
-            self.stop(EndReason.EXCEPTION, f"{type(exc).__name__}: {exc}")
+            from sitl_ctl.link.connection import LinkError
+
+            if isinstance(exc, (LinkError, OSError)) and self.phase is Phase.CONNECT:
+                self.stop(EndReason.PREFLIGHT_FAILED, str(exc))  # refused, no such device, no route
+            else:
+                self.stop(EndReason.EXCEPTION, f"{type(exc).__name__}: {exc}")
         finally:
             try:
                 if self.link is not None and not self.link.closed and self.phase in (Phase.CONTROL, Phase.WAIT):
@@ -535,6 +569,26 @@ class Session:
                     loop.remove_signal_handler(sig)
                 result = self._finish()
         return result
+
+    async def _wait_for_switch(self) -> bool:
+        """WAIT: until the engage switch is high, saying so at the start and every
+        ``notice_every_s`` while it lasts (with the channel's value), within engage_timeout_s."""
+        opts = self.opts
+        ch = opts.engage_channel
+        self._notice(f"waiting for RC{ch} high (>= {opts.engage_threshold_us} us) to engage: flip the switch, "
+                     f"or use --engage-now on SITL (giving up after {opts.engage_timeout_s:g} s)")
+        t0 = time.monotonic()
+        left = opts.engage_timeout_s
+        while left > 0 and self.end_reason is None:
+            if await self._pace(min(opts.notice_every_s, left), self._switch_high):
+                self._notice(f"RC{ch} high: engaging")
+                return True
+            left = opts.engage_timeout_s - (time.monotonic() - t0) if not self.lockstep else left - opts.notice_every_s
+            if left > 0:
+                val = self.rc[ch - 1] if self.rc is not None and len(self.rc) >= ch else None
+                self._notice(f"  still waiting for RC{ch} high: RC{ch} = {'no RC_CHANNELS yet' if val is None else f'{val} us'}, "
+                             f"{opts.engage_timeout_s - left:.0f} of {opts.engage_timeout_s:g} s")
+        return False
 
     def _warm_up(self) -> None:
         """One throwaway tick on a copy of the pipeline, so that the first real tick does not

@@ -968,6 +968,19 @@ class VehicleSim:
 # ---------------------------------------------------------------------------------------
 
 
+def warm_kernels(cfg: VehicleConfig) -> None:
+    """Compile (or load from numba's cache) every per-step kernel before the vehicle listens.
+
+    A lockstep client waits a bounded wall time for each answer, and the first compile of the
+    plant, mixer, sensor and autopilot kernels takes seconds: paid inside the first tick it
+    would look like a dead link. A throwaway copy of the vehicle steps one tick in each flight
+    mode; the real one has not moved."""
+    scratch = VehicleSim(cfg)
+    for custom_mode in (0, 2, 20):  # STABILIZE, ALT_HOLD, GUIDED_NOGPS
+        scratch._set_mode(custom_mode)
+        scratch.tick()
+
+
 class VehicleServer:
     """Runs a VehicleSim behind a listening Link until ``stop()`` (or ``max_sim_s``)."""
 
@@ -979,6 +992,7 @@ class VehicleServer:
         self.parent_pid = parent_pid
         self._next_parent_check = 0.0
         self.sim = sim if sim is not None else VehicleSim(cfg)
+        warm_kernels(cfg)
         self.link: Link = open_link(cfg.listen, source_system=cfg.system_id,
                                     source_component=mavlink.MAV_COMP_ID_AUTOPILOT1,
                                     tlog_path=cfg.tlog_path, heartbeat_hz=0.0)
@@ -1135,7 +1149,10 @@ class EmbeddedVehicle:
     def port(self) -> int | None:
         return None if self.url is None else int(self.url.rsplit(":", 1)[1])
 
-    def start(self, timeout_s: float = 60.0) -> "EmbeddedVehicle":
+    def start(self, timeout_s: float = 120.0, notice=None) -> "EmbeddedVehicle":
+        """Start it and wait until it listens. ``notice`` (a line sink) hears what it waits
+        for if that takes more than a second (the first run compiles the model's kernels),
+        and every 10 s that it is still alive."""
         if self.mode == "thread":
             self.server = VehicleServer(self.config, max_sim_s=self.max_sim_s)
             self.url = self.server.client_url
@@ -1150,9 +1167,15 @@ class EmbeddedVehicle:
         self._stderr = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
                                      start_new_session=True)
-        deadline = time.monotonic() + timeout_s
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
+        next_notice = t0 + 1.0
         line = ""
         while time.monotonic() < deadline:
+            if notice is not None and time.monotonic() >= next_notice:
+                notice("starting the embedded vehicle (a first run compiles its kernels; cached afterwards) ..."
+                       if next_notice == t0 + 1.0 else f"  still starting: {time.monotonic() - t0:.0f} s")
+                next_notice = time.monotonic() + 10.0
             r, _w, _x = select.select([self.proc.stdout], [], [], 0.2)
             if r:
                 line = self.proc.stdout.readline()
