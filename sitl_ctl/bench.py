@@ -1,4 +1,4 @@
-"""``sitl-ctl bench``: how fast is this program on this machine, against the goals of issue 6.
+"""``sitl-ctl bench``: how fast is this program on this machine, against its speed goals.
 
 One run measures, in order:
 
@@ -35,7 +35,7 @@ from typing import Any, Callable
 import click
 import numpy as np
 
-# Goals of issue 6: (section, key, comparison, value, unit/label).
+# Goals: (section, key, comparison, value, unit/label).
 GOALS = {
     "two-step": ("<", 100.0, "µs median"),
     "four-step": ("<", 150.0, "µs median"),
@@ -493,13 +493,19 @@ def _jsonable(x):
 @click.option("--loop-seconds", type=click.FloatRange(min=0.5), default=None,
               help="Seconds per loop-rate test (default 60, or 3 with --quick).")
 def bench_cmd(json_path: Path | None, quick: bool, loop_seconds: float | None) -> None:
-    """Measure this machine against the goals of issue 6 and print a table.
+    """Measure this machine against the speed goals and print a table.
 
     Controller step (each controller), estimator update (and ahrs's, if installed), the
     whole tick, the offline simulator (100 Hz control / 1 kHz physics), replay throughput
     beside pymavlink's raw parse rate on a synthetic 10-minute tlog, and the runtime loop at
     200 and 400 Hz against the embedded vehicle (60 s each). Takes about 3 minutes; --quick
     about half a minute. Pieces that cannot be imported are listed as "not available".
+
+    Examples:
+
+    \b
+      sitl-ctl bench --quick
+      sitl-ctl bench --json bench.json
     """
     click.echo("sitl-ctl bench" + (" --quick" if quick else "") + ": measuring (the machine should be otherwise idle) ...")
     result = run_bench(quick=quick, loop_seconds=loop_seconds, echo=click.echo)

@@ -1,4 +1,4 @@
-"""``sitl-ctl compare``: every controller on the same flights, like for like (issue 3, item 12).
+"""``sitl-ctl compare``: every controller on the same flights, like for like.
 
 The four controllers (four-step, two-step, cascade, se3), each with its default preset and
 options, fly three tasks under three conditions through the offline closed loop

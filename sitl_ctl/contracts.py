@@ -1,4 +1,4 @@
-"""Plug-in contracts of the pipeline: one method each (STYLE.md, "Shape of the code").
+"""Plug-in contracts of the pipeline: one method each (pure kernels behind thin stateful shells).
 
 The estimator, the controllers and the mixer never know which world they run in (a MAVLink
 link, a tlog replay or the offline simulator); these Protocols are the seam.

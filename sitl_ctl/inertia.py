@@ -376,6 +376,27 @@ def peaks_with_prominence(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(peaks, dtype=np.intp), prom
 
 
+def free_oscillation(rng: np.random.Generator, f_n_hz: float, *, fs_hz=500.0, duration_s=60.0, hold_s=2.0, a0_deg=30.0, zeta=0.01, noise_deg=0.2,
+          drift_deg_s=0.3, vib_deg=1.0, vib_hz=98.0, neutral_deg=0.0, jitter=0.0):
+    """A released pendulum: held at a0 for hold_s, then a damped free oscillation at f_n.
+
+    Plus white noise, a drift (linear + a slow quadratic bend) and a vibration line at vib_hz,
+    like the records of Figs 2.2-2.7 (a stand-in record for examples and tests).
+    Returns (t_s, angle_rad, f_damped_hz).
+    """
+    n = int(duration_s * fs_hz)
+    t = np.arange(n) / fs_hz
+    if jitter:
+        t = t + rng.uniform(-jitter, jitter, n) / fs_hz
+    w_n = 2 * math.pi * f_n_hz
+    w_d = w_n * math.sqrt(1 - zeta**2)
+    tau = np.clip(t - hold_s, 0.0, None)
+    x = a0_deg * np.exp(-zeta * w_n * tau) * (np.cos(w_d * tau) + zeta / math.sqrt(1 - zeta**2) * np.sin(w_d * tau))
+    x = x + drift_deg_s * t + 0.002 * (t - duration_s / 2) ** 2
+    x = x + vib_deg * np.sin(2 * math.pi * vib_hz * t + 0.3) + noise_deg * rng.normal(size=n) + neutral_deg
+    return t, x * _DEG, w_d / (2 * math.pi)
+
+
 def plot_analysis(res: OscillationAnalysis, out_dir: str | Path, axis: str = "angle",
                   amplitude_limit_deg: float = 10.0) -> list[Path]:
     """The oscillation (like Figs 2.2/2.4/2.6) and its spectrum (Figs 2.3/2.5/2.7) as PNGs."""
@@ -385,7 +406,7 @@ def plot_analysis(res: OscillationAnalysis, out_dir: str | Path, axis: str = "an
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    name = axis.capitalize()
+    name = "" if axis == "angle" else axis.capitalize() + " "
     paths = []
 
     def finish(fig, ax, legend_loc: str, file_name: str) -> None:
@@ -404,7 +425,7 @@ def plot_analysis(res: OscillationAnalysis, out_dir: str | Path, axis: str = "an
         ax.axhline(s * amplitude_limit_deg, color="C3", ls="--", lw=0.8)
     ax.set_xlabel("time (s)")
     ax.set_ylabel(f"{axis} angle (deg)")
-    ax.set_title(f"Oscillation of {name} Angle")
+    ax.set_title(f"Oscillation of the {name}Angle")
     ax.grid(True, alpha=0.3)
     finish(fig, ax, "upper right", f"inertia_{axis}_oscillation.png")
 
@@ -423,7 +444,7 @@ def plot_analysis(res: OscillationAnalysis, out_dir: str | Path, axis: str = "an
     ax.set_ylim(max(mag_deg[1:].min(), mag_deg.max() * 1e-8), mag_deg.max() * 3)
     ax.set_xlabel("frequency (Hz)")
     ax.set_ylabel("|FFT| amplitude (deg)")
-    ax.set_title(f"FFT of {name} Angle")
+    ax.set_title(f"FFT of the {name}Angle")
     ax.grid(True, which="both", alpha=0.3)
     finish(fig, ax, "lower left", f"inertia_{axis}_fft.png")
     return paths
@@ -435,8 +456,8 @@ def plot_analysis(res: OscillationAnalysis, out_dir: str | Path, axis: str = "an
 
 
 @click.command("inertia")
-@click.option("--mass", "mass_kg", type=float, required=True, help="Vehicle mass m (kg), e.g. 0.526.")
-@click.option("--arm", "arm_m", type=float, required=True,
+@click.option("--mass", "mass_kg", type=float, default=None, help="Vehicle mass m (kg), e.g. 0.526. Required.")
+@click.option("--arm", "arm_m", type=float, default=None,
               help="Distance l from the centre to the suspension point (m), e.g. 0.1125 (Table 2.1, yaw).")
 @click.option("--frequency-hz", type=float, default=None, help="Natural frequency of the oscillation (Hz), if known.")
 @click.option("--csv", "csv_path", type=click.Path(dir_okay=False), default=None,
@@ -454,19 +475,37 @@ def plot_analysis(res: OscillationAnalysis, out_dir: str | Path, axis: str = "an
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None,
               help="Write the oscillation and its spectrum (like Figs 2.2-2.7) as PNGs into this folder.")
 @click.option("--g", "g_m_s2", type=float, default=9.81, show_default=True, help="Gravity (m/s^2).")
-def inertia_cmd(mass_kg: float, arm_m: float, frequency_hz: float | None, csv_path: str | None, tlog_path: str | None,
-                axis: str | None, angle_unit: str, band_hz: tuple[float, float], amplitude_limit_deg: float,
-                plot_dir: str | None, g_m_s2: float) -> None:
+@click.option("--write-example", "example_path", type=click.Path(dir_okay=False), default=None,
+              help="Write a stand-in record (CSV, deg) of the yaw swing of Table 2.1 (0.8821 Hz, released from 30 deg, "
+                   "noise, drift and a 98 Hz vibration line, seeded) and exit: something to try the analysis on.")
+def inertia_cmd(mass_kg: float | None, arm_m: float | None, frequency_hz: float | None, csv_path: str | None,
+                tlog_path: str | None, axis: str | None, angle_unit: str, band_hz: tuple[float, float],
+                amplitude_limit_deg: float, plot_dir: str | None, g_m_s2: float, example_path: str | None) -> None:
     """Moment of inertia from a pendulum oscillation (thesis 2.1, (2.10)).
 
     Give the natural frequency directly, or a recorded free oscillation (CSV or tlog) from
-    which it is found by FFT as in 2.1.2. Examples:
+    which it is found by FFT as in 2.1.2 (a tlog's ATTITUDE roll, pitch or yaw: --axis).
+
+    Examples:
 
     \b
-      sitl-ctl inertia --mass 0.526 --arm 0.1125 --frequency-hz 0.8821        (Table 2.1, yaw)
-      sitl-ctl inertia --mass 0.526 --arm 0.0905 --tlog swing.tlog --axis roll --plot out/
-      sitl-ctl inertia --mass 0.526 --arm 0.1125 --csv yaw.csv --angle-unit rad
+      sitl-ctl inertia --mass 0.526 --arm 0.1125 --frequency-hz 0.8821     # Table 2.1, yaw
+      sitl-ctl inertia --write-example yaw.csv                             # a stand-in record
+      sitl-ctl inertia --mass 0.526 --arm 0.1125 --csv yaw.csv --plot out/ # Figs 2.6/2.7 style
     """
+    if example_path is not None:
+        t, ang, _f = free_oscillation(np.random.default_rng(2018), 0.8821, fs_hz=200.0, duration_s=40.0)
+        try:
+            with open(example_path, "w", newline="") as fh:
+                fh.write("time_s,angle\n")
+                fh.writelines(f"{ti:.4f},{ai / _DEG:.4f}\n" for ti, ai in zip(t, ang))
+        except OSError as exc:
+            raise click.ClickException(f"cannot write {example_path}: {exc.strerror}") from None
+        click.echo(f"wrote {example_path}: {t.size} samples over {t[-1]:.1f} s (time_s, angle in deg); "
+                   f"try: sitl-ctl inertia --mass 0.526 --arm 0.1125 --csv {example_path}")
+        return
+    if mass_kg is None or arm_m is None:
+        raise click.UsageError("--mass and --arm are required")
     sources = [s for s in (frequency_hz is not None, csv_path, tlog_path) if s]
     if len(sources) != 1:
         raise click.UsageError("give exactly one of --frequency-hz, --csv or --tlog")

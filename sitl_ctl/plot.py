@@ -530,6 +530,14 @@ def plot_cmd(log: Path, out_dir: Path | None) -> None:
 
     LOG is any log written by `sitl-ctl simulate`, `fly` or `replay` (--save). Figures whose
     data the log lacks are skipped; the PNG paths written are printed, one per line.
+    Needs matplotlib (the analysis extra).
+
+    Examples:
+
+    \b
+      sitl-ctl fly --duration 10 --log-dir logs/demo
+      sitl-ctl plot logs/demo/controller.npz --out figs
+      sitl-ctl simulate --trajectory figure8 --duration 20 --save run.npz && sitl-ctl plot run.npz
     """
     from sitl_ctl import runlog
     from sitl_ctl.extras import require

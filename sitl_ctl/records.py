@@ -1,4 +1,4 @@
-"""Typed records that cross the pipeline's seams (DESIGN.md "One pipeline, three worlds").
+"""Typed records that cross the pipeline's seams (source -> estimator -> controller -> output, the same in every world).
 
     source -> measurements -> estimator -> state -> controller -> command -> output -> sink
 

@@ -1,4 +1,4 @@
-"""Thesis chapter 4 reproduced in simulation (issue 3 item 11): what docs/chapter4.md found
+"""Thesis chapter 4 reproduced in simulation: what docs/chapter4.md found
 to hold, asserted on short runs of the same scenarios (tools/reproduce_ch4.py builds every
 SimConfig here, so the tests and the tables fly the same thing).
 

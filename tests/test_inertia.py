@@ -7,31 +7,14 @@ import pytest
 from click.testing import CliRunner
 
 from sitl_ctl.cli import main
-from sitl_ctl.inertia import (InertiaError, analyse_oscillation, inertia_from_frequency, inertia_from_omega,
+from sitl_ctl.inertia import (InertiaError, free_oscillation, analyse_oscillation, inertia_from_frequency, inertia_from_omega,
                               load_csv, load_tlog)
 
 DEG = math.pi / 180
 TABLE_2_1_HZ = {"roll": 0.9605, "pitch": 0.8248, "yaw": 0.8821}
 
 
-def swing(rng, f_n_hz, *, fs_hz=500.0, duration_s=60.0, hold_s=2.0, a0_deg=30.0, zeta=0.01, noise_deg=0.2,
-          drift_deg_s=0.3, vib_deg=1.0, vib_hz=98.0, neutral_deg=0.0, jitter=0.0):
-    """A released pendulum: held at a0 for hold_s, then a damped free oscillation at f_n.
-
-    Plus white noise, a drift (linear + a slow quadratic bend) and a vibration line at vib_hz,
-    like the records of Figs 2.2-2.7. Returns (t_s, angle_rad, f_damped_hz).
-    """
-    n = int(duration_s * fs_hz)
-    t = np.arange(n) / fs_hz
-    if jitter:
-        t = t + rng.uniform(-jitter, jitter, n) / fs_hz
-    w_n = 2 * math.pi * f_n_hz
-    w_d = w_n * math.sqrt(1 - zeta**2)
-    tau = np.clip(t - hold_s, 0.0, None)
-    x = a0_deg * np.exp(-zeta * w_n * tau) * (np.cos(w_d * tau) + zeta / math.sqrt(1 - zeta**2) * np.sin(w_d * tau))
-    x = x + drift_deg_s * t + 0.002 * (t - duration_s / 2) ** 2
-    x = x + vib_deg * np.sin(2 * math.pi * vib_hz * t + 0.3) + noise_deg * rng.normal(size=n) + neutral_deg
-    return t, x * DEG, w_d / (2 * math.pi)
+swing = free_oscillation
 
 
 @pytest.fixture
@@ -42,7 +25,7 @@ def rng():
 # ----------------------------------------------------------------------------- (2.10)
 
 def test_table_2_1_yaw_and_roll_pitch_recomputed():
-    # Yaw agrees with Table 2.1; roll/pitch recompute to DESIGN.md's 0.00851 / 0.01308.
+    # Yaw agrees with Table 2.1; roll/pitch recompute to 0.00851 / 0.01308.
     assert inertia_from_frequency(0.526, 0.1125, 0.8821) == pytest.approx(0.01224, abs=5e-6)
     assert inertia_from_frequency(0.526, 0.0905, 0.9605) == pytest.approx(0.00851, abs=5e-6)
     assert inertia_from_frequency(0.526, 0.0905, 0.8248) == pytest.approx(0.01308, abs=5e-6)

@@ -181,7 +181,7 @@ def test_a_wrong_adaptive_law_is_caught(law_sign):
 
 
 def test_I_hat_becomes_a_gain_with_the_published_sim_gains():
-    """What the issue reports, measured: I^_x, I^_y settle at many times the true inertia.
+    """Measured: I^_x, I^_y settle at many times the true inertia.
 
     Not a property to be proud of, but a fact the users must know (I^ is an adaptive gain here,
     not an inertia estimate); this pins the number the report quotes.

@@ -1,4 +1,4 @@
-"""The per-tick fast paths (issue 6) against the plain implementations they replace.
+"""The per-tick fast paths against the plain implementations they replace.
 
 The angles builder computes ``lean_sticks`` once and fills the 18 fields directly, the
 pipeline checks finiteness in scalar code and builds no log row when none is kept. None of
@@ -168,7 +168,7 @@ def test_autopilot_estimator_q_is_the_linalg_norm_quotient_bit_for_bit():
 
 
 def _ref_row(pipe, res, extra) -> dict:
-    """The log row as Pipeline._row built it before issue 6 (straightforward form)."""
+    """The log row as Pipeline._row built it in its straightforward form."""
     t, state, ref, out, cmd = res.row["t_s"], res.state, res.ref, res.out, res.command
     row = {"t_s": t, "t_vehicle_s": pipe.t_vehicle_s, "p_ned_m": state.p_ned_m, "v_ned_m_s": state.v_ned_m_s,
            "q": state.q, "omega_rad_s": state.omega_rad_s, "euler_rad": np.array(o.euler_of(state.q)),

@@ -54,7 +54,7 @@ def test_presets_load_and_unknown_keys_are_errors():
     with pytest.raises(ParamError, match="'kp'"):
         ts.build(VEH, {"kp": 1.0}, ControllerOptions())
     with pytest.raises(ParamError, match="eps2"):
-        ts.build(VEH, {"eps2": [0.5, 0.5, 0.5]}, ControllerOptions())  # scalar (DESIGN.md)
+        ts.build(VEH, {"eps2": [0.5, 0.5, 0.5]}, ControllerOptions())  # scalar (4.86)
     with pytest.raises(ParamError, match="kq"):
         ts.build(VEH, {"kq": [1.0, -1.0, 1.0]}, ControllerOptions())
     with pytest.raises(ParamError, match="inertia_band"):

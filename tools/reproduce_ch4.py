@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Reproduce thesis chapter 4 in simulation (issue 3 item 11), and print what holds.
+"""Reproduce thesis chapter 4 in simulation, and print what holds.
 
 Runs, through ``sitl_ctl.sim.closed_loop.simulate`` (nothing here re-implements the loop):
 
@@ -91,7 +91,7 @@ def scenarios(quick: bool) -> dict[str, Scenario]:
         "jump-circle": Scenario("circle R 1 m, 0.5 rad/s, jump at %g s" % (2.5 if q else 5.0), "circle", CIRCLE,
                                 duration_s=3.0 if q else 15.0, jump_s=2.5 if q else 5.0,
                                 sampled_duration_s=None if q else 20.0),
-        # The issue's data point: entering the circle at full speed (a 0.5 m/s velocity step at
+        # A further case: entering the circle at full speed (a 0.5 m/s velocity step at
         # t = 0, spin_up_s = 0) excites the stiff transient that lifts I_hat.
         "jump-circle0": Scenario("circle R 1 m, 0.5 rad/s, no spin-up (velocity step at 0), jump at %g s"
                                  % (2.5 if q else 5.0), "circle", dict(CIRCLE, spin_up_s=0.0),

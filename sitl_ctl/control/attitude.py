@@ -25,7 +25,7 @@ and (Q_d^-1)' = -Q_d^-1 ⊙ Q_d' ⊙ Q_d^-1, so the first term is
                                          = -1/2 [-w.w, w x w] = [|w|^2 / 2, 0],
 whose vector part is zero (w x w = 0). Only the second term reaches omega_d'.
 
-Choices where the thesis is silent or singular (DESIGN.md "Known slips"):
+Choices where the thesis is silent or singular (docs/thesis-notes.md):
 
 - Assumption 1 guard. (C.5) divides by q_d0 = sqrt(c1 / (2 u_t)), c1 = u_t + g - mu_d3 (D.10),
   which vanishes when the commanded acceleration points straight down at g or more, and by

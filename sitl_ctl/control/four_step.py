@@ -43,7 +43,7 @@ and omega_a' are backward differences of the controller's own mu_d and omega_a o
 ticks, each through a first-order low-pass at ``deriv_filter_hz`` (one tick late); the shell
 keeps the filters and ``step`` advances them.
 
-Bounds (STYLE.md: bound every adaptive estimate): sigma and nu are the thesis's leakage;
+Bounds (every adaptive estimate is bounded): sigma and nu are the thesis's leakage;
 on top, theta is projected into a band: I_hat_min <= I_hat <= I_hat_max, |rho_hat_k| <=
 rho_hat_max. In ``law`` the projection zeroes a rate that pushes an estimate out of its
 band (the projection operator); ``project`` clips.

@@ -18,7 +18,7 @@ sigma-modified law (4.63)
 component of omega_e = omega - omega_alpha (4.42)). Gamma_i = gamma_i I9 (4.2.1 uses
 Gamma = 20 I9), so the kernels take one scalar gamma per network.
 
-Activations (DESIGN.md "Known slips"): 4.2 calls them "tangential", 4.2.1 simulates with
+Activations (docs/thesis-notes.md): 4.2 calls them "tangential", 4.2.1 simulates with
 triangular ones centred at -0.2 (cells 1-3), 0 (cells 4-6), 0.2 (cells 7-9), width 0.06.
 Each cell has two inputs, so the nine centres are read as a 3 x 3 grid: cell k = 3 i + j
 (i, j = 0, 1, 2) sits at (c_i, c_j) with c = (-0.2, 0, 0.2); cells 1-3 then share the

@@ -16,7 +16,7 @@ The law, term by term (numbers are the thesis's):
 
 with (i, j, k) = (1, 2, 3), (2, 1, 3), (3, 1, 2) and w_ei the components of omega_e.
 
-Slips and choices (DESIGN.md):
+Slips and choices (docs/thesis-notes.md):
 - (4.88) cites "(??)": it is (4.84), e1' = e2.
 - (4.115) names the laws rho^ (varrho-hat); they are the delta^ laws of (4.110)-(4.112).
 - (4.110) writes gamma_1 in all three delta rows; gamma_1, gamma_2, gamma_3 is meant.
@@ -81,7 +81,7 @@ class TwoStepGains:
     """Gains of (4.83)-(4.122). Defaults are the simulation set of 4.3.2."""
 
     eps1: float = 0.001  # (4.86) in h(e1, eps1, eps2)
-    eps2: float = 0.5  # scalar: "0.5 I3" in 4.3.2 is a slip (DESIGN.md)
+    eps2: float = 0.5  # scalar: "0.5 I3" in 4.3.2 is a slip (docs/thesis-notes.md)
     eps3: float = 0.001  # h(e2, eps3, eps4)
     eps4: float = 0.5
     k1: float = 1.0  # (4.87), "K1 = I3" in 4.3.2

@@ -38,7 +38,7 @@ first the gyro, θ = (Omega_y - b̂) dt, then the correction, θ = k_P omega_mes
 omega_mes computed on the predicted estimate so that the measurements of t_k meet the
 estimate of t_k (using the estimate of t_k-1, as ahrs does, makes a spurious correction of
 |omega| dt per sample); then normalised. b̂ is updated by explicit Euler with omega_mes of
-the step and clipped to |b̂_i| <= bias_max (a bounded adaptive estimate, STYLE.md).
+the step and clipped to |b̂_i| <= bias_max (a bounded adaptive estimate).
 Initialisation: TRIAD from the first valid accelerometer and magnetometer samples
 (accelerometer only, yaw 0, when the magnetometer is off), then a fast start: k_P =
 k_p_init and k_I = 0 for init_fast_s (a choice, not in [27]), without external aiding.

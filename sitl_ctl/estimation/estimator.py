@@ -1,4 +1,4 @@
-"""The state the controllers see, assembled from the estimators (issue 4, item 3).
+"""The state the controllers see, assembled from the estimators.
 
 ``StateEstimator(kind, params)`` takes measurements (``on_imu``, ``on_mag``, ``on_gps``,
 ``on_local_position``, ``on_attitude``) and gives ``state(t_s) -> VehicleState`` at the

@@ -5,7 +5,7 @@ so that the caller disengages and releases the overrides; finite values out of r
 clamped to the documented limits. Builders are pure: they return a message and send
 nothing (``Link.send`` does).
 
-Output modes (issue 5):
+Output modes:
 
 - ``angles`` -- RC_CHANNELS_OVERRIDE for STABILIZE/ALT_HOLD: roll and pitch sticks from
   the tilt of Q_d, yaw as a rate stick, and **channel 3 = 65535 (ignore) so the throttle

@@ -18,7 +18,7 @@ class VehicleParams:
     mass_kg: float = 0.526  # Table 2.1
     g_m_s2: float = 9.81  # Table 2.1
     # Section 4.4's simulation inertia. Table 2.1 prints (0.0113, 0.0085, 0.0122); (2.10)
-    # applied to its own frequencies gives (0.00851, 0.01308, 0.01224): see DESIGN.md.
+    # applied to its own frequencies gives (0.00851, 0.01308, 0.01224): docs/thesis-notes.md.
     inertia_kg_m2: tuple[float, float, float] = (6.47e-3, 6.47e-3, 12.75e-3)
     # App. G: l1 = half the FL-FR distance, l2 = half the FL-BL distance. Not given in the
     # thesis; a 250 mm-diagonal X frame has l1 = l2 = 0.25 / (2 sqrt 2) = 0.0884 m.

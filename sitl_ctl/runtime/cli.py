@@ -181,7 +181,21 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
         json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m, estimator, set_mode,
         realtime, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
-    position from where the vehicle is at engage; the pilot keeps the throttle."""
+    position from where the vehicle is at engage; the pilot keeps the throttle.
+
+    Every way out (the engage switch, Ctrl-C, SIGTERM, heartbeat or stream lost, tracking
+    error, a NaN, the duration) releases the overrides at once and leaves the logs.
+    Exit status 0 for a flight that ran, 2 when it could not start or failed.
+
+    Examples:
+
+    \b
+      sitl-ctl fly                                   # the embedded vehicle: a 1 m circle, 20 s
+      sitl-ctl fly --controller four-step --trajectory figure8 --duration 30 --json -
+      sitl-ctl fly --output rates --duration 10      # SET_ATTITUDE_TARGET in GUIDED_NOGPS
+      sitl-ctl fly --connect tcp:127.0.0.1:5762 --engage-now   # ArduCopter SITL in ALT_HOLD
+      sitl-ctl fly --connect /dev/ttyACM0,921600 --dry-run     # a Pixhawk on the bench: log, send nothing
+    """
     if not (math.isfinite(rate_hz) and 0 < rate_hz <= MAX_RATE_HZ):
         raise click.BadParameter(f"must be in (0, {MAX_RATE_HZ:g}] Hz", param_hint="--rate")
     if not (math.isfinite(duration_s) and duration_s > 0):

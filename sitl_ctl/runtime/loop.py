@@ -65,7 +65,7 @@ DEFAULT_RATE_HZ = 100.0
 
 
 def check_rate(rate_hz: float) -> float:
-    """A loop rate must be finite, positive and at most 400 Hz (issue 5)."""
+    """A loop rate must be finite, positive and at most 400 Hz (ArduCopter's SCHED_LOOP_RATE)."""
     rate_hz = float(rate_hz)
     if not (math.isfinite(rate_hz) and 0.0 < rate_hz <= MAX_RATE_HZ):
         raise ValueError(f"loop rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz:g}")

@@ -170,7 +170,7 @@ class AutopilotEstimator:
 def _make_estimator(kind: str):
     if kind == "autopilot":
         return AutopilotEstimator()
-    from sitl_ctl.estimation.estimator import StateEstimator  # the ECF on SCALED_IMU (issue 4)
+    from sitl_ctl.estimation.estimator import StateEstimator  # the ECF on SCALED_IMU
 
     return StateEstimator("ecf")
 

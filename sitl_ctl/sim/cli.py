@@ -1,4 +1,4 @@
-"""``sitl-ctl simulate``: the offline flight a user runs first (issue 3 item 10, issue 4 item 4)."""
+"""``sitl-ctl simulate``: the offline flight a user runs first."""
 from __future__ import annotations
 
 import json
@@ -179,7 +179,7 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
 
       sitl-ctl simulate --controller two-step --trajectory circle --duration 20
 
-      sitl-ctl simulate --controller four-step --gains thesis-4step-sim --mode continuous --duration 2
+      sitl-ctl simulate --controller two-step --gains thesis-2step-sim --mode continuous --trajectory step --duration 1
     """
     from sitl_ctl.control.registry import ControllerOptions
     from sitl_ctl.model.wind import flight_gusts_for

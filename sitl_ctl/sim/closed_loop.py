@@ -1,6 +1,6 @@
 """Offline closed loop: reference -> (estimator) -> controller -> mixer -> plant (4.1)-(4.4).
 
-Two ways to run a controller (issue 3, "continuous" and "sampled"):
+Two ways to run a controller ("continuous" and "sampled"):
 
 - **sampled** (the default, what every MAVLink flight is): ``controller.step`` at
   ``control_hz`` with its command held (zero-order hold) over the control period; the
@@ -12,7 +12,7 @@ Two ways to run a controller (issue 3, "continuous" and "sampled"):
   evaluated at every integrator stage and its adaptive states theta are integrated with
   the plant, on the augmented state z = [x, theta]: classical RK4 at ``continuous_dt_s``
   (default 2e-5 s: the published two-step gains are stiff and RK4 at 1e-4 s diverges,
-  DESIGN.md) or one of scipy's adaptive solvers (``continuous_solver="LSODA"`` etc.),
+  docs/thesis-notes.md) or one of scipy's adaptive solvers (``continuous_solver="LSODA"`` etc.),
   segment by segment between log instants. The wrench acts on the plant directly, as in
   the thesis's Matlab simulations (no mixer, no PWM limits); the ``saturated`` column
   then says whether the mixer *would* have saturated at the log instant. ``project`` is

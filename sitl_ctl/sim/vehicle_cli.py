@@ -65,8 +65,15 @@ def vehicle_cmd(listen, lockstep, rate_hz, wind_m_s, wind_from_deg, seed, start,
     """Run the embedded vehicle: the thesis's QAV250 model, sensors and a simulated pilot
     behind a MAVLink 2 endpoint that behaves like ArduCopter SITL (heartbeat, modes STABILIZE /
     ALT_HOLD / GUIDED_NOGPS, arming, SET_MESSAGE_INTERVAL, parameters, RC override rules,
-    motor passthrough). Connect with e.g. `sitl-ctl fly --connect tcp:127.0.0.1:5760` or
-    `mavproxy.py --master=tcp:127.0.0.1:5760`. Stop with Ctrl-C."""
+    motor passthrough). Stop with Ctrl-C.
+
+    Examples (two terminals):
+
+    \b
+      sitl-ctl vehicle --listen tcpin:127.0.0.1:5760
+      sitl-ctl fly --connect tcp:127.0.0.1:5760 --engage-now     # or flip RC7 from a GCS
+      mavproxy.py --master=tcp:127.0.0.1:5760                    # a GCS on the same vehicle
+    """
     from sitl_ctl.params import ParamError
     from sitl_ctl.sim.vehicle import VehicleConfig, VehicleServer
 
