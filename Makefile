@@ -2,7 +2,7 @@
 #   make fly    installs the runtime only (numpy, numba, pymavlink, click) and flies the
 #               embedded vehicle
 #   make test   adds the test extras (and the analysis extra: matplotlib, scipy) and runs
-#               the suite; SITL tests run when SITL_CTL_ARDUCOPTER / SITL_CTL_PX4 name a build
+#               the everyday suite; `make test-slow` the long runs and the real-SITL flights
 PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -15,7 +15,7 @@ PIP := $(BIN)/python -m pip --disable-pip-version-check -qq
 # (see pyproject.toml's test extra).
 MAVPROXY := MAVProxy>=1.8.70
 
-.PHONY: fly test install install-test clean
+.PHONY: fly test test-slow test-all install install-test clean
 
 $(BIN)/python:
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH (or: make PY=python3 ...)"; exit 1; }
@@ -39,7 +39,16 @@ install-test: $(TESTDEPS)
 fly: $(RUNTIME)
 	@$(BIN)/sitl-ctl fly
 
+# The everyday suite: everything but the long simulations and the real-SITL flights.
 test: $(TESTDEPS)
+	$(BIN)/python -m pytest -q -m "not slow and not sitl"
+
+# What `make test` leaves out (CI runs both): long runs, and the real ArduCopter/PX4 SITL
+# flights when SITL_CTL_ARDUCOPTER / SITL_CTL_PX4 name a build (they skip with the reason otherwise).
+test-slow: $(TESTDEPS)
+	$(BIN)/python -m pytest -q -m "slow or sitl"
+
+test-all: $(TESTDEPS)
 	$(BIN)/python -m pytest -q
 
 clean:

@@ -488,7 +488,7 @@ def _jsonable(x):
 
 @click.command("bench")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write every figure measured to this JSON file.")
+              help="Also write every figure measured as JSON to this file ('-': stdout, the table then to stderr).")
 @click.option("--quick", is_flag=True, help="Short runs (seconds, not minutes): rough figures, for a smoke check.")
 @click.option("--loop-seconds", type=click.FloatRange(min=0.5), default=None,
               help="Seconds per loop-rate test (default 60, or 3 with --quick).")
@@ -507,10 +507,11 @@ def bench_cmd(json_path: Path | None, quick: bool, loop_seconds: float | None) -
       sitl-ctl bench --quick
       sitl-ctl bench --json bench.json
     """
-    click.echo("sitl-ctl bench" + (" --quick" if quick else "") + ": measuring (the machine should be otherwise idle) ...")
-    result = run_bench(quick=quick, loop_seconds=loop_seconds, echo=click.echo)
-    click.echo(format_table(result))
-    if json_path is not None:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(_jsonable(result), indent=2))
-        click.echo(f"wrote {json_path}")
+    from sitl_ctl.outpaths import Report, check_file
+
+    check_file(json_path, "--json")
+    out = Report(json_path)
+    out.echo("sitl-ctl bench" + (" --quick" if quick else "") + ": measuring (the machine should be otherwise idle) ...")
+    result = run_bench(quick=quick, loop_seconds=loop_seconds, echo=out.echo)
+    out.echo(format_table(result))
+    out.write_json(json.dumps(_jsonable(result), indent=2))

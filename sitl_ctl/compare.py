@@ -355,7 +355,7 @@ def _progress(done: int, total: int, case: Case, r: CaseResult) -> None:
               help="Steady wind speed (m/s, air moving north) in the wind-5 condition.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random generator.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
-              help="Also write every run's numbers to this JSON file.")
+              help="Also write every run's numbers as JSON to this file ('-': stdout, the table then to stderr).")
 def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], tasks: tuple[str, ...],
                 conditions: tuple[str, ...], mode: str | None, rate_hz: float | None, drag_n_s_m: float,
                 inertia_scale: float, wind_m_s: float, seed: int, json_path: str | None) -> None:
@@ -367,7 +367,15 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
 
     \b
       sitl-ctl compare --duration 20 --jobs 2 --json compare.json
+      sitl-ctl compare --duration 5 --task circle --controller two-step --controller cascade
     """
+    from sitl_ctl.outpaths import Report, check_file
+
+    check_file(json_path, "--json")
+    for name, v in (("--duration", duration_s), ("--rate", rate_hz), ("--inertia-scale", inertia_scale),
+                    ("--wind", wind_m_s), ("--drag", drag_n_s_m)):
+        if v is not None and not math.isfinite(v):
+            raise click.BadParameter(f"must be a finite number, got {v}", param_hint=name)
     ctrls = list(controllers) or list(CONTROLLERS)
     tks = [Task(t) for t in tasks] or list(Task)
     conds = [Condition(c) for c in conditions] or list(Condition)
@@ -377,7 +385,8 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
     results = run_cases(cases, jobs=jobs, progress=_progress)
     wall = time.perf_counter() - t0
     table = markdown_table(results, ctrls, tks, conds, inertia_scale, wind_m_s)
-    click.echo(table)
+    out = Report(json_path)
+    out.echo(table)
     errors = [r for r in results if r.error]
     for r in errors:
         click.echo(f"error in {r.controller} / {r.task} / {r.condition}: {r.error}", err=True)
@@ -399,8 +408,6 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
             "runs": [asdict(r) for r in results],
             "table_markdown": table,
         }
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(doc, indent=2))
-        click.echo(f"wrote {json_path}", err=True)
+        out.write_json(json.dumps(doc, indent=2))
     if errors and len(errors) == len(results):
         raise click.ClickException("every run failed (see the errors above)")

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from click.testing import CliRunner
 
 from sitl_ctl.bench import check_goals, format_table
@@ -11,6 +13,7 @@ from sitl_ctl.cli import main
 SECTIONS = ("machine", "controllers", "estimator", "tick", "sim", "replay", "loop", "goals")
 
 
+@pytest.mark.slow
 def test_quick_bench_runs_and_writes_the_json(tmp_path):
     out = tmp_path / "bench.json"
     r = CliRunner().invoke(main, ["bench", "--quick", "--loop-seconds", "1", "--json", str(out)])

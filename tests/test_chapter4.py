@@ -16,6 +16,8 @@ import pytest
 
 from sitl_ctl.sim.closed_loop import simulate
 
+pytestmark = pytest.mark.slow  # chapter 4 reproduced: continuous-time runs of seconds each
+
 _spec = importlib.util.spec_from_file_location("reproduce_ch4",
                                                Path(__file__).resolve().parents[1] / "tools" / "reproduce_ch4.py")
 ch4 = importlib.util.module_from_spec(_spec)

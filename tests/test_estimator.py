@@ -234,6 +234,7 @@ def test_ahrs_frame_mapping_is_right():
     assert out["ahrs"][1] < 0.2  # noiseless: only ahrs's own discretisation lag remains
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["hover", "figure8"])
 def test_at_least_as_accurate_as_ahrs_mahony(kind):
     """Mean over seeds of the RMS error after 5 s. The error of both is dominated by the
@@ -253,6 +254,7 @@ def test_at_least_as_accurate_as_ahrs_mahony(kind):
 
 # --- a quadrotor-consistent manoeuvre (a documented limitation of [27]'s assumption) -------
 
+@pytest.mark.slow
 def test_quadrotor_figure8_accelerometer_sees_thrust_only():
     """On (4.2) without drag the accelerometer reads -(T/m) e3 whatever the tilt, so [27]'s
     gravity direction pulls the estimate towards level while the vehicle accelerates. The

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from sitl_ctl.runtime.pipeline import PipelineConfig
-from sitl_ctl.runtime.session import EndReason, Session, SessionOptions
+from sitl_ctl.runtime.session import EXIT_NOT_STARTED, EndReason, Session, SessionOptions
 
 pytestmark = pytest.mark.integration
 
@@ -37,7 +37,7 @@ def test_cold_cache_flies_first_time_and_says_why_it_waits(tmp_path):
 
 def test_connect_to_nothing_is_a_clear_preflight_failure(tmp_path):
     r = _fly(tmp_path, "--connect", "udpin:127.0.0.1:0", "--duration", "1", "--log-dir", "log")
-    assert r.returncode == 2
+    assert r.returncode == EXIT_NOT_STARTED
     assert "connecting to udpin:127.0.0.1:0; waiting for the vehicle's heartbeat" in r.stderr
     assert "ended: preflight_failed" in r.stdout and "no vehicle heartbeat" in r.stdout
     logs = r.stdout.split("logs:")[1].split()

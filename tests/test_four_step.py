@@ -162,6 +162,7 @@ def test_derivatives_exact_when_the_tilt_limit_acts():
 # ---------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_sim_preset_tracks_a_step_in_continuous_time():
     ctl = make("thesis-4step-sim", mode="continuous")
     x0 = np.zeros(13)
@@ -185,6 +186,7 @@ def test_sim_preset_converges_from_an_initial_error():
     assert log["e1_norm"][-1] < 0.25 * log["e1_norm"][0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_bounded_errors_and_estimates_4_82(seed):
     """(4.82) V' <= -a V + b: every term of V stays bounded. Continuous time (RK4, the law at

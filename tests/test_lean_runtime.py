@@ -34,6 +34,7 @@ def _run(tmp_path, *args, timeout=240):
                           capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_runtime_commands_need_no_extra(tmp_path):
     (tmp_path / "sitecustomize.py").write_text(SITECUSTOMIZE)
     probe = subprocess.run([sys.executable, "-c", "import scipy"], env=dict(os.environ, PYTHONPATH=str(tmp_path)),

@@ -31,21 +31,34 @@ def test_deadlines_are_an_absolute_grid(use_timerfd):
     assert s["jitter_p50_ms"] < 5.0  # loose: a loaded machine; the bench gives real numbers
 
 
+class _SteppedClock:
+    """A monotonic clock that moves 0.1 ms per reading and jumps when told: the scheduler's
+    overrun arithmetic, whatever the machine's load (real sleeps only shorten the spin)."""
+
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        self.now += 1e-4
+        return self.now
+
+
 def test_overruns_are_counted_and_skipped_not_bunched():
-    t = WallClockTicker(200.0)
+    clock = _SteppedClock()
+    t = WallClockTicker(200.0, use_timerfd=False, clock=clock)
     n = [0]
 
     def tick(w):
         n[0] += 1
         if n[0] == 5:
-            time.sleep(0.0175)  # 3.5 periods: deadlines 6, 7, 8 are missed
+            clock.now += 0.0175  # a 3.5-period tick: deadlines 6, 7, 8 are missed
         return 0.0
 
     stats = asyncio.run(run_fixed_rate(t, tick, lambda: n[0] >= 12))
-    assert stats.overruns >= 3
+    assert stats.overruns == 3
     d = np.asarray(stats.deadline_s)
     gaps = np.round(np.diff(d) / 0.005).astype(int)
-    assert gaps[4] == stats.overruns + 1 and set(gaps[:4]) == {1}  # the skip is one jump on the grid
+    assert gaps[4] == stats.overruns + 1 and set(gaps[:4]) == {1} and set(gaps[5:]) == {1}  # one jump on the grid
 
 
 def test_lockstep_ticks_on_data_and_times_out():

@@ -135,6 +135,7 @@ def initial(rng, perr, ref=circle_ref, att_err=0.01):
     return x0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_V_nonincreasing_thesis_sim_gains(seed):
     """4.3.2 gains, set-point, 5 cm position error, RK4 at 2e-5 s over 0.3 s."""

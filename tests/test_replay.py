@@ -305,6 +305,7 @@ def test_replay_of_a_lockstep_fly_session_reproduces_every_command(lockstep_fly)
     _check_identical(lockstep_fly, replay_file(lockstep_fly.tlog))
 
 
+@pytest.mark.slow
 def test_replay_of_a_wall_clock_fly_session_reproduces_every_command(tmp_path):
     """On the wall clock the tick times are the tlog stamps of the commands (the session
     stamps each command with its tick's wake time, possibly before the messages read in

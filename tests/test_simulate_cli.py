@@ -85,18 +85,14 @@ def test_bad_input_is_a_clear_error(args, needle):
 
 
 def test_plot_missing_module_is_a_clear_error(monkeypatch, tmp_path):
-    import builtins
+    """Without the analysis extra --plot says which package and how to get it, before the run."""
+    import importlib.util
 
-    real_import = builtins.__import__
-
-    def fake(name, *a, **k):
-        if name == "sitl_ctl.plot":
-            raise ImportError("No module named 'sitl_ctl.plot'")
-        return real_import(name, *a, **k)
-
-    monkeypatch.setattr(builtins, "__import__", fake)
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "matplotlib" else real(name, *a))
     r = _run("--controller", "cascade", "--duration", "0.2", "--no-noise", "--plot", str(tmp_path / "figs"))
-    assert r.exit_code != 0 and "--plot needs sitl_ctl.plot" in r.output
+    assert r.exit_code != 0 and "--plot needs matplotlib" in r.output and "sitl-ctl[analysis]" in r.output
+    assert not (tmp_path / "figs").exists()
 
 
 def test_diverging_run_reports_and_does_not_crash(tmp_path):

@@ -225,6 +225,7 @@ def test_pilot_stick_profile_parses_and_refuses_bad_input():
 PUSH = (2.5, 4.5, -300)  # vehicle-time window (s) and pitch offset (us): stick forward
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_fly_sticks_moves_north_by_the_integrated_distance_then_holds(tmp_path):
     from _wall_limit import wall_limit

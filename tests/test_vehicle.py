@@ -497,6 +497,7 @@ def test_lockstep_tick_ends_with_system_time_and_400_hz_streams_fill_every_tick(
     assert sim.t == pytest.approx(0.1, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_subprocess_vehicle_does_not_outlive_a_killed_parent(tmp_path):
     """The program that started the vehicle dies by SIGKILL: the vehicle exits by itself."""
     import os

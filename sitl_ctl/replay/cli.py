@@ -678,7 +678,7 @@ def _jsonable(x):
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write the figure set (sitl-ctl plot) of the replay here.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Write the summary (messages, bad_frames, realtime_factor, commands, ...) here.")
+              help="Write the summary (messages, bad_frames, realtime_factor, commands, ...) as JSON here ('-': stdout).")
 @click.option("--save", "save_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Save the replay's run log (.npz, as sitl-ctl fly writes) here.")
 @click.option("--compare-pymavlink", is_flag=True,
@@ -694,16 +694,20 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
 
     Examples:
 
+    \b
+      sitl-ctl fly --duration 5 --log-dir logs/fly-1
       sitl-ctl replay logs/fly-1/flight.tlog --json replay.json
-
-      sitl-ctl replay logs/fly-1/flight.tlog --controller four-step --plot figs
-
-      sitl-ctl replay mavproxy.tlog --controller two-step --rate 100 --save replay.npz
+      sitl-ctl replay logs/fly-1/flight.tlog --controller four-step --save replay.npz
+      sitl-ctl replay logs/fly-1/flight.tlog --ticks rate --rate 100 --json -
     """
     from sitl_ctl.extras import require
+    from sitl_ctl.outpaths import Report, check_dir, check_file
 
     if plot_dir is not None:
         require("matplotlib", "--plot")
+    check_file(json_path, "--json")
+    check_file(save_path, "--save")
+    check_dir(plot_dir, "--plot")
     overrides = {"controller": controller, "gains": gains, "output": output, "estimator": estimator,
                  "trajectory": trajectory}
     try:
@@ -717,51 +721,52 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
         raw = pymavlink_parse_rate(tlog)
         res["pymavlink"] = raw
         res["ratio_to_pymavlink"] = (res["msgs_per_s"] / raw["msgs_per_s"]) if raw["msgs_per_s"] and res["msgs_per_s"] else None
+    out = Report(json_path)
     log = res.pop("_runlog", None)
     r = res["reader"]
-    click.echo(f"{tlog}: {res['messages']} messages over {res['log_duration_s']:.1f} s of log, "
-               f"replayed in {res['wall_s']:.3f} s ({res['realtime_factor'] or 0:.0f}x real time, "
-               f"{res['msgs_per_s'] or 0:,.0f} msg/s; first tick {res['first_tick_s'] * 1e3:.0f} ms "
-               f"loading compiled kernels)")
-    click.echo(f"  damage: {res['bad_frames']} bad frames (bad CRC {r['bad_crc']}, resyncs {r['resyncs']}, "
-               f"truncated {r['truncated']}, {r['skipped_bytes']} bytes skipped), unknown ids {r['unknown']}, "
-               f"gaps {r['gaps']} (max {r['max_gap_s']:.3f} s), clock jumps {r['clock_jumps']}")
+    out.echo(f"{tlog}: {res['messages']} messages over {res['log_duration_s']:.1f} s of log, "
+             f"replayed in {res['wall_s']:.3f} s ({res['realtime_factor'] or 0:.0f}x real time, "
+             f"{res['msgs_per_s'] or 0:,.0f} msg/s; first tick {res['first_tick_s'] * 1e3:.0f} ms "
+             f"loading compiled kernels)")
+    out.echo(f"  damage: {res['bad_frames']} bad frames (bad CRC {r['bad_crc']}, resyncs {r['resyncs']}, "
+             f"truncated {r['truncated']}, {r['skipped_bytes']} bytes skipped), unknown ids {r['unknown']}")
+    # A pause in the recording (a lockstep vehicle waiting for a first-run compile, a link
+    # outage) is timing, not damage: nothing in the file is wrong.
+    out.echo(f"  timing: gaps {r['gaps']} (max {r['max_gap_s']:.3f} s), "
+             f"clock jumps {r['clock_jumps']}")
     for name, d in res["derived_streams"].items():
         if isinstance(d, dict):
-            click.echo(f"  {name} derived from {d['from']} ({d['messages']} messages): the log has no {name}")
-    click.echo(f"  ticks ({res['ticks_mode']}): {res['commands']} commands produced, {res['tick_errors']} ticks "
+            out.echo(f"  {name} derived from {d['from']} ({d['messages']} messages): the log has no {name}")
+    out.echo(f"  ticks ({res['ticks_mode']}): {res['commands']} commands produced, {res['tick_errors']} ticks "
                f"not run" + (f" (first: {res['first_tick_error']})" if res["first_tick_error"] else ""))
     if res["message_errors"]:
-        click.echo(f"  {res['message_errors']} messages the pipeline could not take (first: {res['first_message_error']})")
+        out.echo(f"  {res['message_errors']} messages the pipeline could not take (first: {res['first_message_error']})")
     if res["ticks_mode"] == "recorded" and res["recorded_commands"] == 0:
-        click.echo("  this session sent no commands (a dry run?): replay it with --ticks rate")
+        out.echo("  this session sent no commands (a dry run?): replay it with --ticks rate")
     if res["never_ready"]:
         have = ", ".join(sorted(r["by_type"]))
-        click.echo(f"  the pipeline never had what it needs to tick: {res['pipeline_needs']} "
+        out.echo(f"  the pipeline never had what it needs to tick: {res['pipeline_needs']} "
                    f"from system {res['config']['target_system']}; this log has: {have}")
     if res.get("attitude_vs_autopilot_deg", {}).get("n"):
         a = res["attitude_vs_autopilot_deg"]
-        click.echo(f"  our attitude vs the autopilot's: rms {a['rms']:.3f} deg, max {a['max']:.3f} deg")
+        out.echo(f"  our attitude vs the autopilot's: rms {a['rms']:.3f} deg, max {a['max']:.3f} deg")
     if res["recorded_commands"]:
-        click.echo(f"  recorded commands: {res['recorded_commands']}, equal to the replay: {res['commands_equal']}, "
+        out.echo(f"  recorded commands: {res['recorded_commands']}, equal to the replay: {res['commands_equal']}, "
                    f"max |difference| {res['max_abs_command_diff']}")
     else:
-        click.echo("  no recorded commands in this log (max_abs_command_diff: null)")
+        out.echo("  no recorded commands in this log (max_abs_command_diff: null)")
     if compare_pymavlink:
-        click.echo(f"  pymavlink raw parse of the same file: {res['pymavlink']['msgs_per_s']:,.0f} msg/s; "
+        out.echo(f"  pymavlink raw parse of the same file: {res['pymavlink']['msgs_per_s']:,.0f} msg/s; "
                    f"replay / pymavlink = {res['ratio_to_pymavlink']:.2f}")
     if save_path is not None and log is not None:
         log.save(save_path)
-        click.echo(f"  run log: {save_path}")
+        out.echo(f"  run log: {save_path}")
     if plot_dir is not None and log is not None:
         if len(log) == 0:
-            click.echo("  no ticks ran: nothing to plot")
+            out.echo("  no ticks ran: nothing to plot")
         else:
             from sitl_ctl.plot import plot_run
 
             paths = plot_run(log.arrays(), log.meta, plot_dir)
-            click.echo(f"  {len(paths)} figures in {plot_dir}")
-    if json_path is not None:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(_jsonable(res), indent=2, default=str))
-        click.echo(f"  summary: {json_path}")
+            out.echo(f"  {len(paths)} figures in {plot_dir}")
+    out.write_json(json.dumps(_jsonable(res), indent=2, default=str))

@@ -36,7 +36,13 @@ def _notice_sink(text: str) -> None:
 
 
 def _default_log_dir() -> Path:
-    return Path("logs") / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    """logs/<UTC second>/, or logs/<UTC second>-2/ ... when a flight started in the same second."""
+    base = Path("logs") / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    path, n = base, 1
+    while path.exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    return path
 
 
 def _fmt(v, unit="", nd=3):
@@ -70,7 +76,7 @@ def print_summary(d: dict, err: bool = False) -> None:
 def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gains=None, trajectory="hover",
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
             sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
-            props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, realtime=False, trajectory_kw=None,
+            props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, overwrite=False, realtime=False, trajectory_kw=None,
             pilot_sticks=None) -> dict:
     """Run one session and return the JSON summary (the ``fly`` command's engine)."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
@@ -92,7 +98,9 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
     cfg = PipelineConfig(output=output, controller=controller, gains=gains, trajectory=trajectory,
                          trajectory_kw=dict(trajectory_kw or {}), rate_hz=rate_hz,
                          time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run)
-    log_dir = Path(log_dir) if log_dir else _default_log_dir()
+    from sitl_ctl.runtime.session import claim_log_dir
+
+    log_dir = claim_log_dir(Path(log_dir) if log_dir else _default_log_dir(), overwrite)
     # Bad input is found before anything starts: the URL, the controller and its preset,
     # the trajectory (building a Pipeline checks the last three).
     if connect is not None:
@@ -117,7 +125,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
         opts = SessionOptions(url=connect, pipeline=cfg, duration_s=duration_s, log_dir=log_dir, sysid=sysid,
                               engage_now=bool(engage_now), engage_channel=engage_channel, stale_s=stale_s,
                               max_error_m=max_error_m, set_mode=bool(set_mode), props_off_confirmed=props_off,
-                              status=status, notice=notice, realtime=realtime, motors_handover=(mode is OutputMode.MOTORS and embedded is not None))
+                              status=status, notice=notice, realtime=realtime, overwrite=overwrite, motors_handover=(mode is OutputMode.MOTORS and embedded is not None))
         if mode is OutputMode.RATES and embedded is not None:
             _set_guid_options(connect)
         result = asyncio.run(Session(opts).run())
@@ -159,7 +167,10 @@ def _set_guid_options(url: str) -> None:
                    "(us from centre over vehicle-time windows in s; pitch < 0 = forward).")
 @click.option("--rate", "rate_hz", type=float, default=100.0, show_default=True, help=f"Loop rate, Hz (<= {MAX_RATE_HZ:g}).")
 @click.option("--duration", "duration_s", type=float, default=20.0, show_default=True, help="Seconds under control.")
-@click.option("--log-dir", type=click.Path(file_okay=False), default=None, help="Default: ./logs/<UTC timestamp>/")
+@click.option("--log-dir", type=click.Path(file_okay=False), default=None,
+              help="Where the tlog, controller log and session summary go. Default: ./logs/<UTC timestamp>/ "
+                   "(a new one per flight). One that already holds a flight is refused, unless --overwrite.")
+@click.option("--overwrite", is_flag=True, help="Allow a --log-dir that already holds a flight's logs.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary as JSON to FILE ('-': stdout).")
 @click.option("--lockstep/--no-lockstep", default=None,
               help="Advance the vehicle only when we answer (embedded vehicle; default there) or run on the wall clock.")
@@ -178,14 +189,16 @@ def _set_guid_options(url: str) -> None:
 @click.option("--i-confirm-props-off", "props_off", is_flag=True,
               help="Required for --output motors against anything but the embedded vehicle.")
 def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s, log_dir,
-        json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m, estimator, set_mode,
+        overwrite, json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m, estimator, set_mode,
         realtime, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
     position from where the vehicle is at engage; the pilot keeps the throttle.
 
-    Every way out (the engage switch, Ctrl-C, SIGTERM, heartbeat or stream lost, tracking
-    error, a NaN, the duration) releases the overrides at once and leaves the logs.
-    Exit status 0 for a flight that ran, 2 when it could not start or failed.
+    Every way out (the engage switch, Ctrl-C, SIGTERM/SIGHUP/SIGQUIT, heartbeat or stream
+    lost, tracking error, a NaN, the duration) releases the overrides at once and leaves the
+    logs. Exit status: 0 ended as asked (duration, or the pilot's switch), 2 bad command
+    line, 3 did not start (preflight refused, not engaged), 4 a failsafe ended it,
+    5 interrupted by a signal.
 
     Examples:
 
@@ -202,6 +215,10 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
         raise click.BadParameter("must be > 0", param_hint="--duration")
     if not (math.isfinite(stale_s) and stale_s > 0) or not (math.isfinite(max_error_m) and max_error_m > 0):
         raise click.BadParameter("--stale and --max-error must be > 0")
+    from sitl_ctl.outpaths import BadInput, Report, check_dir, check_file
+
+    check_file(json_path, "--json")
+    check_dir(log_dir, "--log-dir")
     from sitl_ctl.control.reference import reference_kinds
 
     if trajectory is None:
@@ -220,19 +237,19 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
                     engage_now=engage_now, dry_run=dry_run, sysid=sysid, engage_channel=engage_channel,
                     stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
                     set_mode=set_mode, status=_status_sink, notice=_notice_sink, realtime=realtime, trajectory_kw=trajectory_kw,
-                    pilot_sticks=pilot_sticks)
+                    pilot_sticks=pilot_sticks, overwrite=overwrite)
     except (ValueError, OSError) as exc:
-        raise click.ClickException(str(exc)) from None
+        raise BadInput(str(exc)) from None
     if sys.stderr.isatty():
         sys.stderr.write("\n")
-    print_summary(d, err=json_path == "-")  # stdout is the JSON's then
-    if json_path == "-":
-        click.echo(json.dumps(d, indent=2, default=str))
-    elif json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(d, indent=2, default=str))
-    if d["end_reason"] in ("preflight_failed", "exception", "nan", "link_lost", "not_engaged"):
-        raise SystemExit(2)
+    out = Report(json_path)
+    print_summary(d, err=out.json_to_stdout)
+    out.write_json(json.dumps(d, indent=2, default=str))
+    from sitl_ctl.runtime.session import EXIT_CODES, EndReason
+
+    code = EXIT_CODES[EndReason(d["end_reason"])]
+    if code:
+        raise SystemExit(code)
 
 
 def bench_loop(rate_hz: float, seconds: float, *, lockstep: bool = False, realtime: bool = True,

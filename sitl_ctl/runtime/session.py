@@ -52,6 +52,8 @@ class EndReason(str, Enum):
     SWITCH = "switch"
     SIGINT = "sigint"
     SIGTERM = "sigterm"
+    SIGHUP = "sighup"  # the terminal or SSH session closed
+    SIGQUIT = "sigquit"
     HEARTBEAT_LOST = "heartbeat_lost"
     STALE_STREAM = "stale_stream"
     NAN = "nan"
@@ -60,6 +62,43 @@ class EndReason(str, Enum):
     PREFLIGHT_FAILED = "preflight_failed"
     LINK_LOST = "link_lost"
     NOT_ENGAGED = "not_engaged"
+
+
+# Exit status of `sitl-ctl fly` by how the session ended: the same event, the same code, on
+# every time base. 2 is click's own for bad command-line input (nothing started).
+EXIT_OK = 0          # ended as asked: the duration flown, or the pilot took over with the switch
+EXIT_NOT_STARTED = 3  # preflight refused, no vehicle, never engaged
+EXIT_FAILSAFE = 4     # a failsafe released control: link, heartbeat, stale data, tracking, NaN, exception
+EXIT_INTERRUPTED = 5  # a signal: Ctrl-C, SIGTERM, SIGHUP, SIGQUIT
+EXIT_CODES: dict[EndReason, int] = {
+    EndReason.DURATION: EXIT_OK, EndReason.SWITCH: EXIT_OK,
+    EndReason.PREFLIGHT_FAILED: EXIT_NOT_STARTED, EndReason.NOT_ENGAGED: EXIT_NOT_STARTED,
+    EndReason.HEARTBEAT_LOST: EXIT_FAILSAFE, EndReason.STALE_STREAM: EXIT_FAILSAFE, EndReason.NAN: EXIT_FAILSAFE,
+    EndReason.EXCEPTION: EXIT_FAILSAFE, EndReason.TRACKING_ERROR: EXIT_FAILSAFE, EndReason.LINK_LOST: EXIT_FAILSAFE,
+    EndReason.SIGINT: EXIT_INTERRUPTED, EndReason.SIGTERM: EXIT_INTERRUPTED, EndReason.SIGHUP: EXIT_INTERRUPTED,
+    EndReason.SIGQUIT: EXIT_INTERRUPTED,
+}
+
+# What a session writes into its log directory; a directory holding any of them is a flight.
+LOG_FILES = ("flight.tlog", "controller.npz", "session.json")
+
+
+def claim_log_dir(path: Path, overwrite: bool = False) -> Path:
+    """Create ``path`` for a new session; refuse one that already holds a flight's logs
+    (no log is ever overwritten silently) unless ``overwrite``."""
+    path = Path(path)
+    held = [n for n in LOG_FILES if (path / n).exists()]
+    if held and not overwrite:
+        raise ValueError(f"{path} already holds a flight ({', '.join(held)}): choose another --log-dir "
+                         "or pass --overwrite")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"cannot write logs into {path}: {exc.strerror or exc}") from None
+    return path
 
 
 class Phase(str, Enum):
@@ -121,6 +160,7 @@ class SessionOptions:
     # (the embedded vehicle / SITL: the autopilot flies its own motors until engage)
     motors_handover: bool = False
     lockstep_timeout_s: float = 2.0
+    overwrite: bool = False  # a log_dir that already holds a flight: refused unless True
     status: Callable[[str], None] | None = None  # live status line sink (~2 Hz)
     notice: Callable[[str], None] | None = None  # one line per wait: what it waits for, alive, why it gave up
     notice_every_s: float = 10.0  # a long wait says it is alive this often (wall time)
@@ -495,13 +535,14 @@ class Session:
     async def run(self) -> SessionResult:
         loop = asyncio.get_running_loop()
         installed = []
-        for sig, reason in ((signal.SIGINT, EndReason.SIGINT), (signal.SIGTERM, EndReason.SIGTERM)):
+        for sig, reason in ((signal.SIGINT, EndReason.SIGINT), (signal.SIGTERM, EndReason.SIGTERM),
+                            (signal.SIGHUP, EndReason.SIGHUP), (signal.SIGQUIT, EndReason.SIGQUIT)):
             try:
                 loop.add_signal_handler(sig, self.stop, reason, f"received {sig.name}")
                 installed.append(sig)
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
-        self.log_dir.mkdir(parents=True, exist_ok=True)
+        claim_log_dir(self.log_dir, self.opts.overwrite)
         self.ticker = (LockstepTicker(self.cfg.rate_hz, timeout_s=self.opts.lockstep_timeout_s) if self.lockstep
                        else WallClockTicker(self.cfg.rate_hz))
         reader_fd = None

@@ -187,6 +187,7 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
     from sitl_ctl.sim.closed_loop import SimConfig, SimError, simulate as run
 
     from sitl_ctl.extras import require
+    from sitl_ctl.outpaths import Report, check_dir, check_file
 
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise click.BadParameter(f"must be > 0 s, got {duration_s}", param_hint="--duration")
@@ -194,6 +195,9 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         require("matplotlib", "--plot")
     if mode == "continuous" and solver != "rk4":
         require("scipy", f"--solver {solver}")
+    check_file(json_path, "--json")
+    check_file(save_path, "--save")
+    check_dir(plot_dir, "--plot")
     if save_path is not None and save_path.suffix != ".npz":
         raise click.BadParameter(f"{save_path}: the file name must end in .npz", param_hint="--save")
     note = None
@@ -268,28 +272,20 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         report["attitude_error_rms_deg"] = s.get("attitude_error_rms_deg")
         report["position_estimate_rms_m"] = s.get("position_estimate_rms_m")
 
+    out = Report(json_path)
     width = max(len(k) for k in report)
-    click.echo(f"sitl-ctl simulate: {controller} ({resolved}) on {trajectory}, {mode}")
+    out.echo(f"sitl-ctl simulate: {controller} ({resolved}) on {trajectory}, {mode}")
     for key, val in report.items():
         if key in ("controller", "gains", "trajectory", "mode") or (key == "diverged_reason" and not val):
             continue
-        click.echo(f"  {key:<{width}}  {_fmt(val)}")
+        out.echo(f"  {key:<{width}}  {_fmt(val)}")
 
     if save_path is not None:
         result.save_npz(save_path)
-        click.echo(f"saved {save_path}")
-    if json_path is not None:
-        text = json.dumps(report, indent=2)
-        if str(json_path) == "-":
-            click.echo(text)
-        else:
-            json_path.parent.mkdir(parents=True, exist_ok=True)
-            json_path.write_text(text + "\n")
-            click.echo(f"wrote {json_path}")
+        out.echo(f"saved {save_path}")
+    out.write_json(json.dumps(report, indent=2))
     if plot_dir is not None:
-        try:
-            from sitl_ctl.plot import plot_run
-        except ImportError as exc:
-            raise click.ClickException(f"--plot needs sitl_ctl.plot ({exc})") from None
+        from sitl_ctl.plot import plot_run
+
         paths = plot_run(result.arrays, dict(result.meta, summary=s), plot_dir)
-        click.echo(f"wrote {len(paths)} figures to {plot_dir}")
+        out.echo(f"wrote {len(paths)} figures to {plot_dir}")

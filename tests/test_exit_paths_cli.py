@@ -1,0 +1,114 @@
+"""`sitl-ctl fly` as a script or CI sees it: exit codes by how the flight ended, logs never
+overwritten, bad output paths refused before anything starts, SIGHUP handled like SIGTERM."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from click.testing import CliRunner
+
+from sitl_ctl.cli import main
+from sitl_ctl.runtime.session import EXIT_CODES, EXIT_FAILSAFE, EXIT_INTERRUPTED, EXIT_NOT_STARTED, EndReason
+
+pytestmark = pytest.mark.integration
+
+
+def test_every_end_reason_has_one_documented_code():
+    assert set(EXIT_CODES) == set(EndReason)
+    assert {r for r, c in EXIT_CODES.items() if c == 0} == {EndReason.DURATION, EndReason.SWITCH}
+    help_text = CliRunner().invoke(main, ["fly", "--help"]).output
+    for code in (0, 2, EXIT_NOT_STARTED, EXIT_FAILSAFE, EXIT_INTERRUPTED):
+        assert f"{code} " in help_text
+
+
+def test_failsafe_exit_code_and_no_overwrite(tmp_path):
+    log = tmp_path / "log"
+    r = CliRunner().invoke(main, ["fly", "--duration", "3", "--max-error", "0.002", "--log-dir", str(log)])
+    assert r.exit_code == EXIT_FAILSAFE, r.output
+    assert "ended: tracking_error" in r.output
+    before = {p.name: p.stat().st_mtime_ns for p in log.iterdir()}
+    assert {"flight.tlog", "controller.npz", "session.json"} <= set(before)
+    # a second flight into the same folder is refused before anything starts
+    again = CliRunner().invoke(main, ["fly", "--duration", "1", "--log-dir", str(log)])
+    assert again.exit_code == 2 and "already holds a flight" in again.output and "--overwrite" in again.output
+    assert {p.name: p.stat().st_mtime_ns for p in log.iterdir()} == before
+    ok = CliRunner().invoke(main, ["fly", "--duration", "1", "--log-dir", str(log), "--overwrite"])
+    assert ok.exit_code == 0, ok.output
+    assert json.loads((log / "session.json").read_text())["end_reason"] == "duration"
+
+
+def test_default_log_dirs_are_unique_within_a_second(tmp_path, monkeypatch):
+    from sitl_ctl.runtime.cli import _default_log_dir
+    from sitl_ctl.runtime.session import claim_log_dir
+
+    monkeypatch.chdir(tmp_path)
+    first = claim_log_dir(_default_log_dir())
+    (first / "flight.tlog").write_bytes(b"")
+    second = _default_log_dir()
+    assert second != first and second.name.startswith(first.name)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--json", "{f}/fly.json"], "--json: cannot write"),
+    (["--json", "."], "is a directory"),  # click's own check (dir_okay=False)
+    (["--log-dir", "{f}/log"], "--log-dir: cannot write"),
+    (["--log-dir", "{f}"], "is a file"),  # click's own check (file_okay=False)
+])
+def test_unwritable_outputs_are_refused_before_the_flight(tmp_path, args, says):
+    (tmp_path / "file").write_text("")  # a path under a file cannot be made, even by root
+    args = [a.format(f=tmp_path / "file") for a in args]
+    r = CliRunner().invoke(main, ["fly", "--duration", "1", *args])
+    assert r.exit_code == 2 and says in r.output and "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("cmd", [["simulate", "--duration", "1"], ["replay", "{tmp}/x.tlog"], ["compare", "--duration", "1"],
+                                 ["bench", "--quick"]])
+def test_a_bad_json_path_is_refused_before_any_work(tmp_path, cmd):
+    (tmp_path / "x.tlog").write_bytes(b"")
+    (tmp_path / "file").write_text("")
+    cmd = [c.format(tmp=tmp_path) for c in cmd]
+    r = CliRunner().invoke(main, [*cmd, "--json", str(tmp_path / "file" / "under-a-file.json")])
+    assert r.exit_code == 2 and "--json" in r.output and "Traceback" not in r.output
+
+
+@pytest.mark.slow
+def test_json_dash_means_stdout_and_stdout_only(tmp_path):
+    r = subprocess.run([sys.executable, "-c", "from sitl_ctl.cli import main; main()", "simulate", "--duration", "1",
+                        "--json", "-"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["duration_s"] == 1.0  # nothing but the JSON on stdout
+    assert "sitl-ctl simulate:" in r.stderr
+
+
+def test_compare_refuses_nan(tmp_path):
+    r = CliRunner().invoke(main, ["compare", "--duration", "nan"])
+    assert r.exit_code == 2 and "finite" in r.output
+
+
+@pytest.mark.slow
+def test_sighup_releases_and_keeps_the_logs(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", "from sitl_ctl.cli import main; main()", "fly", "--duration", "60",
+                             "--log-dir", "log"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        for line in proc.stderr:  # the status line starts once engaged
+            if line.startswith("t ") or time.monotonic() > deadline:
+                break
+        proc.send_signal(signal.SIGHUP)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == EXIT_INTERRUPTED, out + err
+    assert "ended: sighup" in out
+    s = json.loads((tmp_path / "log" / "session.json").read_text())
+    assert s["end_reason"] == "sighup"
+    from sitl_ctl import runlog
+
+    arrays, meta = runlog.load(tmp_path / "log" / "controller.npz")
+    assert len(arrays["t_s"]) > 0 and meta["end_reason"] == "sighup"
