@@ -46,7 +46,9 @@ from typing import Any, Callable, Mapping, Sequence
 
 import click
 
-CONTROLLERS: tuple[str, ...] = ("four-step", "two-step", "cascade", "se3")
+from sitl_ctl.control.registry import controller_names
+
+CONTROLLERS: tuple[str, ...] = controller_names()
 
 
 class Task(str, Enum):

@@ -30,12 +30,12 @@ array (the record owns it; consumers never write into it, records.py).
 from __future__ import annotations
 
 import math
-from enum import Enum
 from typing import Callable, Sequence
 
 import numpy as np
 
 from sitl_ctl._jit import jit
+from sitl_ctl.control.registry import TrajectoryKind
 from sitl_ctl.records import ReferenceSample
 
 __all__ = [
@@ -560,35 +560,33 @@ class Waypoints:
 # ---------------------------------------------------------------------------------------
 
 
-class ReferenceKind(str, Enum):
-    HOVER = "hover"
-    STEP = "step"
-    CIRCLE = "circle"
-    FIGURE8 = "figure8"
-    WAYPOINTS = "waypoints"
+# The names live in the registry (one list for every command); this table holds the
+# analytic kinds. STICKS is not here: it is control.stick_reference, built by the pipeline.
+ReferenceKind = TrajectoryKind
 
-
-_TABLE: dict[ReferenceKind, Callable[..., object]] = {
-    ReferenceKind.HOVER: Hover,
-    ReferenceKind.STEP: SmoothStep,
-    ReferenceKind.CIRCLE: Circle,
-    ReferenceKind.FIGURE8: Figure8,
-    ReferenceKind.WAYPOINTS: Waypoints,
+_TABLE: dict[TrajectoryKind, Callable[..., object]] = {
+    TrajectoryKind.HOVER: Hover,
+    TrajectoryKind.STEP: SmoothStep,
+    TrajectoryKind.CIRCLE: Circle,
+    TrajectoryKind.FIGURE8: Figure8,
+    TrajectoryKind.WAYPOINTS: Waypoints,
 }
 
 
 def reference_kinds() -> list[str]:
-    return [k.value for k in ReferenceKind]
+    return [k.value for k in _TABLE]
 
 
-def make_reference(name: ReferenceKind | str, **kwargs):
+def make_reference(name: TrajectoryKind | str, **kwargs):
     """Build a reference by name (hover, step, circle, figure8, waypoints) with keyword parameters.
 
     Unknown names and unknown keywords raise ReferenceError naming them.
     """
     try:
-        kind = ReferenceKind(name)
+        kind = TrajectoryKind(name)
     except ValueError:
+        kind = None
+    if kind not in _TABLE:
         raise ReferenceError(f"unknown reference {name!r}; choose one of {', '.join(reference_kinds())}") from None
     cls = _TABLE[kind]
     import inspect

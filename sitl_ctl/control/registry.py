@@ -1,4 +1,8 @@
-"""Choose a controller by name and gain preset: an Enum and a table, no if/elif chains.
+"""The names a user can choose: controllers (with their gain presets) and trajectories.
+
+Every command's ``--controller`` and ``--trajectory`` choices are built from the Enums here
+(``sitl_ctl.cli_options``), so ``fly``, ``simulate``, ``compare`` and ``replay`` offer the
+same lists. Choosing is an Enum and a table, no if/elif chains.
 
 A preset is a TOML file in ``sitl_ctl/data/gains/`` (or any path) with
 
@@ -27,6 +31,56 @@ class ControllerKind(str, Enum):
     TWO_STEP = "two-step"  # 4.3: adaptive backstepping, saturated errors
     CASCADE = "cascade"  # baseline: ArduPilot-style P/PID cascade
     SE3 = "se3"  # baseline: Lee, Leok & McClamroch, CDC 2010
+
+
+DEFAULT_CONTROLLER = ControllerKind.TWO_STEP
+
+
+def controller_names() -> tuple[str, ...]:
+    return tuple(k.value for k in ControllerKind)
+
+
+class TrajectoryKind(str, Enum):
+    """Where the set-point comes from: an analytic reference (control.reference) or the pilot."""
+
+    HOVER = "hover"
+    STEP = "step"
+    CIRCLE = "circle"
+    FIGURE8 = "figure8"
+    WAYPOINTS = "waypoints"
+    STICKS = "sticks"  # the pilot's sticks integrated into the set-point (control.stick_reference)
+
+
+# Other names a user may type for a kind.
+TRAJECTORY_ALIASES: dict[str, TrajectoryKind] = {"pilot": TrajectoryKind.STICKS}
+
+# Kinds that need the pilot's RC sticks, which only a flight (or its replay) has.
+NEEDS_RC: frozenset[TrajectoryKind] = frozenset({TrajectoryKind.STICKS})
+
+
+def trajectory_kind(name: "TrajectoryKind | str") -> TrajectoryKind:
+    """The kind a trajectory name (or alias) stands for; ValueError naming the choices."""
+    if isinstance(name, TrajectoryKind):
+        return name
+    kind = TRAJECTORY_ALIASES.get(name)
+    if kind is not None:
+        return kind
+    try:
+        return TrajectoryKind(name)
+    except ValueError:
+        raise ValueError(f"unknown trajectory {name!r}; choose one of {', '.join(trajectory_names())}") from None
+
+
+def trajectory_names(rc: bool = True) -> tuple[str, ...]:
+    """Every name a user may give (aliases after their kind); ``rc=False`` leaves out the kinds
+    that need the pilot's sticks (an offline simulation has none)."""
+    out = []
+    for kind in TrajectoryKind:
+        if not rc and kind in NEEDS_RC:
+            continue
+        out.append(kind.value)
+        out.extend(a for a, k in TRAJECTORY_ALIASES.items() if k is kind)
+    return tuple(out)
 
 
 @dataclass(frozen=True, slots=True)

@@ -42,7 +42,10 @@ from typing import Any, Mapping
 import click
 import numpy as np
 
+from sitl_ctl.cli_options import TrajectoryParam, controller_option, trajectory_epilog, trajectory_help
+from sitl_ctl.control.registry import DEFAULT_CONTROLLER
 from sitl_ctl.replay.tlog import TlogReader, TlogStats, TlogWriter, pymavlink_parse_rate
+from sitl_ctl.runtime.outputs import OutputMode
 
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 MSG_RC_CHANNELS_OVERRIDE = 70
@@ -658,18 +661,17 @@ def _jsonable(x):
     return x
 
 
-@click.command("replay")
+@click.command("replay", epilog=trajectory_epilog())
 @click.argument("tlog", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--controller", type=click.Choice(["four-step", "two-step", "cascade", "se3"]), default=None,
-              help="Controller to replay with; default: the session's, or two-step.")
+@controller_option(None, help=f"Controller to replay with; default: the session's, or {DEFAULT_CONTROLLER.value}.")
 @click.option("--gains", default=None, help="Gain preset name or TOML path (default: the session's / the controller's).")
-@click.option("--output", type=click.Choice(["angles", "rates", "motors"]), default=None,
+@click.option("--output", type=click.Choice([m.value for m in OutputMode]), default=None,
               help="Output mode to encode (default: the session's, or angles).")
 @click.option("--estimator", type=click.Choice(["autopilot", "ecf"]), default=None,
               help="autopilot: the vehicle's ATTITUDE_QUATERNION + LOCAL_POSITION_NED; ecf: our filter on the IMU.")
-@click.option("--trajectory", type=click.Choice(["hover", "step", "circle", "figure8", "waypoints", "sticks", "pilot"]),
-              default=None,
-              help="Reference, anchored where the vehicle is at the first tick; default: the session's, or hover.")
+@click.option("--trajectory", type=TrajectoryParam(), default=None,
+              help="Reference, anchored where the vehicle is at the first tick; it replaces the session's "
+                   "(name and keys; default: the session's, or hover): " + trajectory_help())
 @click.option("--rate", "rate_hz", type=float, default=None, help="Tick rate for logs without recorded commands (Hz).")
 @click.option("--ticks", type=click.Choice(["auto", "recorded", "rate"]), default="auto", show_default=True,
               help="recorded: tick at each command the session sent; rate: tick at --rate on the log's clock.")
@@ -700,8 +702,9 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
 
       sitl-ctl replay mavproxy.tlog --controller two-step --rate 100 --save replay.npz
     """
-    overrides = {"controller": controller, "gains": gains, "output": output, "estimator": estimator,
-                 "trajectory": trajectory}
+    overrides = {"controller": controller, "gains": gains, "output": output, "estimator": estimator}
+    if trajectory is not None:
+        overrides.update(trajectory=trajectory.name, trajectory_kw=dict(trajectory.kwargs))
     try:
         res = replay_file(tlog, overrides=overrides, ticks=ticks, rate_hz=rate_hz,
                           keep_log=plot_dir is not None or save_path is not None, session=session)

@@ -16,11 +16,12 @@ from pathlib import Path
 
 import click
 
+from sitl_ctl.cli_options import TrajectoryParam, controller_option, trajectory_epilog, trajectory_help
+from sitl_ctl.control.registry import DEFAULT_CONTROLLER as _DEFAULT_KIND, TrajectoryKind
 from sitl_ctl.runtime.loop import MAX_RATE_HZ
 from sitl_ctl.runtime.outputs import OutputMode
 
-_CONTROLLERS = ["four-step", "two-step", "cascade", "se3"]
-DEFAULT_CONTROLLER = "two-step"
+DEFAULT_CONTROLLER = _DEFAULT_KIND.value
 
 
 def _status_sink(text: str) -> None:
@@ -129,23 +130,24 @@ def _set_guid_options(url: str) -> None:
         ParamClient(link).set("GUID_OPTIONS", 8.0)
 
 
-@click.command("fly")
+@click.command("fly", epilog=trajectory_epilog())
 @click.option("--connect", default=None, metavar="URL",
               help="MAVLink connection string (tcp:127.0.0.1:5760, udpin:0.0.0.0:14550, /dev/ttyACM0,921600). "
                    "Default: start the embedded vehicle and fly it.")
 @click.option("--output", type=click.Choice([m.value for m in OutputMode]), default="angles", show_default=True,
               help="angles: RC override roll/pitch/yaw (STABILIZE/ALT_HOLD); rates: SET_ATTITUDE_TARGET body rates "
                    "(GUIDED_NOGPS, GUID_OPTIONS bit 3); motors: per-motor PWM by (G.7)-(G.10) (SITL/props off).")
-@click.option("--controller", type=click.Choice(_CONTROLLERS), default=DEFAULT_CONTROLLER, show_default=True)
+@controller_option(DEFAULT_CONTROLLER)
 @click.option("--gains", default=None, help="Gain preset name or TOML file (default: the controller's).")
-@click.option("--trajectory", default=None,
-              help="hover, step, circle, figure8, waypoints; anchored where the vehicle is at engage. "
+@click.option("--trajectory", type=TrajectoryParam(), default=None,
+              help=trajectory_help() + " Anchored where the vehicle is at engage: the path starts there, its "
+                   "north, east, altitude and heading are relative to that point. "
                    "sticks (or pilot): the pilot's roll/pitch sticks command a horizontal velocity that is "
                    "integrated into the set-point, yaw stick a heading rate (thesis 4.2.2; reads RC_CHANNELS, "
                    "so --output rates or motors). "
                    "Default: circle (R 1 m, 0.5 rad/s) on the embedded vehicle, hover with --connect.")
 @click.option("--stick-speed", "stick_speed_m_s", type=float, default=None,
-              help="sticks: horizontal speed at full stick, m/s (default 2).")
+              help="sticks: horizontal speed at full stick, m/s (default 2; the same as sticks:speed=).")
 @click.option("--pilot-sticks", default=None, metavar="PROFILE",
               help="Embedded vehicle: the simulated pilot's scripted sticks, 'T0-T1:pitch=-300,roll=0;...' "
                    "(us from centre over vehicle-time windows in s; pitch < 0 = forward).")
@@ -180,18 +182,18 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
         raise click.BadParameter("must be > 0", param_hint="--duration")
     if not (math.isfinite(stale_s) and stale_s > 0) or not (math.isfinite(max_error_m) and max_error_m > 0):
         raise click.BadParameter("--stale and --max-error must be > 0")
-    from sitl_ctl.control.reference import reference_kinds
-
     if trajectory is None:
-        trajectory = "circle" if connect is None else "hover"
-    kinds = reference_kinds() + ["sticks", "pilot"]
-    if trajectory not in kinds:
-        raise click.BadParameter(f"choose one of {', '.join(kinds)}", param_hint="--trajectory")
-    trajectory_kw = {}
+        trajectory = TrajectoryParam().convert("circle" if connect is None else "hover", None, None)
+    trajectory_kw = dict(trajectory.kwargs)
     if stick_speed_m_s is not None:
-        if trajectory not in ("sticks", "pilot"):
+        if trajectory.kind is not TrajectoryKind.STICKS:
             raise click.BadParameter("only with --trajectory sticks", param_hint="--stick-speed")
-        trajectory_kw["max_speed_m_s"] = stick_speed_m_s
+        if not (math.isfinite(stick_speed_m_s) and stick_speed_m_s > 0):
+            raise click.BadParameter(f"must be > 0 m/s, got {stick_speed_m_s:g}", param_hint="--stick-speed")
+        if trajectory_kw.setdefault("max_speed_m_s", stick_speed_m_s) != stick_speed_m_s:
+            raise click.BadParameter(f"{stick_speed_m_s:g} m/s, but --trajectory {trajectory} says "
+                                     f"{trajectory_kw['max_speed_m_s']:g}: give one", param_hint="--stick-speed")
+    trajectory = trajectory.name
     try:
         d = run_fly(connect=connect, output=output, controller=controller, gains=gains, trajectory=trajectory,
                     rate_hz=rate_hz, duration_s=duration_s, log_dir=log_dir, lockstep=lockstep,

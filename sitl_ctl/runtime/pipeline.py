@@ -32,6 +32,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from sitl_ctl.control.registry import TrajectoryKind, trajectory_kind
 from sitl_ctl.link.encode import CommandError
 from sitl_ctl.records import (AttitudeSample, ControlOutput, GpsSample, ImuSample, LocalPositionSample,
                               MagSample, RcSample, ReferenceSample, VehicleState)
@@ -242,7 +243,7 @@ class Pipeline:
         self.vehicle = vehicle if vehicle is not None else load_vehicle(config.vehicle)
         self.controller = controller if controller is not None else self._build_controller()
         self.estimator = estimator if estimator is not None else _make_estimator(config.estimator)
-        if reference is None and config.trajectory in ("sticks", "pilot"):  # the pilot's sticks (4.2.2)
+        if reference is None and trajectory_kind(config.trajectory) is TrajectoryKind.STICKS:  # the pilot's (4.2.2)
             from sitl_ctl.control.stick_reference import StickReference
 
             reference = StickReference(**dict(config.trajectory_kw))

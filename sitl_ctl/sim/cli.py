@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-CONTROLLERS = ("four-step", "two-step", "cascade", "se3")
-TRAJECTORIES = ("hover", "step", "circle", "figure8", "waypoints")
+from sitl_ctl.cli_options import TrajectoryParam, controller_option, trajectory_epilog, trajectory_help
+from sitl_ctl.control.registry import DEFAULT_CONTROLLER
 
 
 def _floats(text: str, n: int | None, what: str) -> tuple[float, ...]:
@@ -115,15 +115,16 @@ def _fmt(v) -> str:
     return str(v)
 
 
-@click.command("simulate")
-@click.option("--controller", type=click.Choice(CONTROLLERS), default="two-step", show_default=True,
-              help="Position controller: the thesis's four-step (4.2) or two-step (4.3) law, or a baseline.")
+@click.command("simulate", epilog=trajectory_epilog(rc=False))
+@controller_option(DEFAULT_CONTROLLER.value,
+                   help="Position controller: the thesis's four-step (4.2) or two-step (4.3) law, or a baseline.")
 @click.option("--gains", "preset", metavar="PRESET", default=None,
               help="Gain preset name (sitl_ctl/data/gains) or TOML path; default: the controller's own.")
-@click.option("--trajectory", type=click.Choice(TRAJECTORIES), default="hover", show_default=True,
-              help="Reference P_d(t) (analytic derivatives to the 4th).")
+@click.option("--trajectory", type=TrajectoryParam(rc=False), default="hover", show_default=True,
+              help="Reference P_d(t) (analytic derivatives to the 4th): " + trajectory_help(rc=False))
 @click.option("--ref", "ref_params", multiple=True, callback=_parse_ref_params, metavar="KEY=VALUE",
-              help="Reference parameter (repeatable), e.g. --ref radius_m=2 --ref omega_rad_s=0.8.")
+              help="The reference's own keyword argument in SI units (repeatable), e.g. --ref radius_m=2 "
+                   "--ref omega_rad_s=0.8; beside --trajectory's keys, not the same argument twice.")
 @click.option("--duration", "duration_s", type=float, default=10.0, show_default=True, metavar="S",
               help="Simulated time (s).")
 @click.option("--mode", type=click.Choice(["sampled", "continuous"]), default="sampled", show_default=True,
@@ -199,6 +200,11 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         else:
             estimator = "truth"
             note = "note: the estimator package is not available; the controller sees the true state"
+    overlap = sorted(set(trajectory.kwargs) & set(ref_params))
+    if overlap:
+        raise click.BadParameter(f"{', '.join(overlap)} already set by --trajectory {trajectory}", param_hint="--ref")
+    ref_params = {**trajectory.kwargs, **ref_params}
+    trajectory = trajectory.name
     resolved = preset
     try:
         from sitl_ctl.control import registry
