@@ -11,7 +11,7 @@ import click
 
 from sitl_ctl.control.registry import controller_names, trajectory_names
 
-__all__ = ["TrajectoryParam", "controller_option", "trajectory_epilog"]
+__all__ = ["TrajectoryParam", "controller_option", "trajectory_epilog", "trajectory_help"]
 
 
 class TrajectoryParam(click.ParamType):

@@ -46,7 +46,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import click
 
-from sitl_ctl.control.registry import controller_names
+from sitl_ctl.control.registry import LoopMode, choices, controller_names
 
 CONTROLLERS: tuple[str, ...] = controller_names()
 
@@ -344,7 +344,7 @@ def _progress(done: int, total: int, case: Case, r: CaseResult) -> None:
               help="Only these tasks (repeatable; default all three).")
 @click.option("--condition", "conditions", type=click.Choice([c.value for c in Condition]), multiple=True,
               help="Only these conditions (repeatable; default all three).")
-@click.option("--mode", type=click.Choice(["sampled", "continuous"]), default=None,
+@click.option("--mode", type=click.Choice(choices(LoopMode)), default=None,
               help="How the controllers run (default: the simulator's default, sampled).")
 @click.option("--rate", "rate_hz", type=click.FloatRange(min=1.0), default=None,
               help="Control rate in sampled mode (Hz; default: the simulator's).")

@@ -230,6 +230,10 @@ def test_help_lists_the_same_choices_and_every_key():
     choice = "[" + "|".join(controller_names()) + "]"
     for c, out in outs.items():
         assert choice in out, c
+    for c in ("simulate", "compare"):
+        assert "--mode [sampled|continuous]" in outs[c], c
+    for c in ("fly", "replay"):
+        assert "--output [angles|rates|motors]" in outs[c], c
     for c in ("fly", "simulate", "replay"):
         assert "NAME[:KEY=VALUE,...]" in outs[c]
         assert "circle: radius (m), speed (m/s), omega (rad/s), altitude (m)" in outs[c]

@@ -508,9 +508,6 @@ class FourStepController:
 
     def __init__(self, vehicle: VehicleParams, gains: FourStepGains, options: ControllerOptions = ControllerOptions()):
         require(0.0 < options.max_tilt_deg < 89.0, f"max_tilt_deg must be in (0, 89), got {options.max_tilt_deg}")
-        require(options.derivatives in ("exact", "filtered"),
-                f"derivatives must be 'exact' or 'filtered', got {options.derivatives!r}")
-        require(options.yaw_mode in ("thesis", "setpoint"), f"yaw_mode must be 'thesis' or 'setpoint', got {options.yaw_mode!r}")
         self.vehicle, self.gains, self.options = vehicle, gains, options
         self._G = gains.packed()
         self._ca, self._cb = nn.grid_centres(gains.nn_centres)

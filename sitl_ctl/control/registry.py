@@ -83,15 +83,47 @@ def trajectory_names(rc: bool = True) -> tuple[str, ...]:
     return tuple(out)
 
 
+class YawMode(str, Enum):
+    THESIS = "thesis"  # q_d3 = 0 (App. C): heading not controlled
+    SETPOINT = "setpoint"  # track ReferenceSample.yaw_rad (an extension)
+
+
+class Derivatives(str, Enum):
+    EXACT = "exact"  # along the model
+    FILTERED = "filtered"  # numerical, for flight data
+
+
+class LoopMode(str, Enum):
+    SAMPLED = "sampled"  # the controller at its rate, zero-order hold (every real flight)
+    CONTINUOUS = "continuous"  # at every integrator stage, adaptive states with the plant (chapter 4)
+
+
+def choices(enum: type[Enum]) -> tuple[str, ...]:
+    """An Enum's values, for a click.Choice."""
+    return tuple(e.value for e in enum)
+
+
 @dataclass(frozen=True, slots=True)
 class ControllerOptions:
-    """Choices that are not gains: how the law is run, not how hard it pushes."""
+    """Choices that are not gains: how the law is run, not how hard it pushes.
+
+    The three named choices are checked here, once, against their Enums (and stored as
+    their plain string values); every controller can rely on them.
+    """
 
     adapt: bool = True  # False freezes every adaptive estimate at its initial value (--no-adapt)
-    yaw_mode: str = "thesis"  # "thesis": q_d3 = 0 (App. C); "setpoint": track ReferenceSample.yaw_rad
+    yaw_mode: str = YawMode.THESIS.value  # YawMode
     max_tilt_deg: float = 45.0  # like ArduPilot's ANGLE_MAX (4500 cdeg default)
-    derivatives: str = "exact"  # "exact": along the model; "filtered": numerical, for flight data
-    mode: str = "sampled"  # "sampled" (ZOH at the control rate) or "continuous" (with the plant)
+    derivatives: str = Derivatives.EXACT.value  # Derivatives
+    mode: str = LoopMode.SAMPLED.value  # LoopMode
+
+    def __post_init__(self) -> None:
+        for name, enum in (("yaw_mode", YawMode), ("derivatives", Derivatives), ("mode", LoopMode)):
+            value = getattr(self, name)
+            try:
+                object.__setattr__(self, name, enum(value).value)
+            except ValueError:
+                raise ParamError(f"{name} must be one of {', '.join(choices(enum))}, got {value!r}") from None
 
 
 # kind -> "module:function" building it; default preset per kind.

@@ -41,7 +41,7 @@ class TrajectorySpecError(ValueError):
 @dataclass(frozen=True)
 class Key:
     name: str
-    unit: str  # "m", "m/s", "rad/s", "s", "deg", "deg/s", "us", "rad/s" ... or "" for a word/path
+    unit: str  # "m", "m/s", "rad/s", "s", "deg", "deg/s"; "" for a word or a path
     help: str
     check: str = "finite"  # "finite" | "positive" | "nonneg" | "nonzero" | "path" | "word"
     choices: tuple[str, ...] = ()
@@ -104,7 +104,7 @@ def _number(kind: TrajectoryKind, key: Key, text: str) -> float:
     bad = {"positive": x <= 0, "nonneg": x < 0, "nonzero": x == 0}.get(key.check, False)
     if bad:
         need = {"positive": "> 0", "nonneg": ">= 0", "nonzero": "nonzero"}[key.check]
-        raise TrajectorySpecError(f"{where} must be {need} {key.unit}, got {text!r}".replace("  ", " "))
+        raise TrajectorySpecError(f"{where} must be {need} {key.unit}, got {text!r}")
     return x
 
 

@@ -383,10 +383,6 @@ class TwoStepController:
 
     def __post_init__(self) -> None:
         o = self.options
-        if o.derivatives not in ("exact", "filtered"):
-            raise ParamError(f"derivatives must be 'exact' or 'filtered', got {o.derivatives!r}")
-        if o.yaw_mode not in ("thesis", "setpoint"):
-            raise ParamError(f"yaw_mode must be 'thesis' or 'setpoint', got {o.yaw_mode!r}")
         if not (0.0 < o.max_tilt_deg < 90.0):
             raise ParamError(f"max_tilt_deg must be in (0, 90), got {o.max_tilt_deg}")
         self._gv = pack_gains(self.gains)

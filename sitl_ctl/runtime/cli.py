@@ -183,7 +183,9 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
     if not (math.isfinite(stale_s) and stale_s > 0) or not (math.isfinite(max_error_m) and max_error_m > 0):
         raise click.BadParameter("--stale and --max-error must be > 0")
     if trajectory is None:
-        trajectory = TrajectoryParam().convert("circle" if connect is None else "hover", None, None)
+        from sitl_ctl.control.trajectory_spec import parse_trajectory
+
+        trajectory = parse_trajectory("circle" if connect is None else "hover")
     trajectory_kw = dict(trajectory.kwargs)
     if stick_speed_m_s is not None:
         if trajectory.kind is not TrajectoryKind.STICKS:

@@ -1,4 +1,4 @@
-"""``sitl-ctl simulate``: the offline flight a user runs first (issue 3 item 10, issue 4 item 4)."""
+"""``sitl-ctl simulate``: the offline flight a user runs first."""
 from __future__ import annotations
 
 import json
@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from sitl_ctl.cli_options import TrajectoryParam, controller_option, trajectory_epilog, trajectory_help
-from sitl_ctl.control.registry import DEFAULT_CONTROLLER
+from sitl_ctl.control.registry import DEFAULT_CONTROLLER, LoopMode, YawMode, choices
 
 
 def _floats(text: str, n: int | None, what: str) -> tuple[float, ...]:
@@ -127,7 +127,7 @@ def _fmt(v) -> str:
                    "--ref omega_rad_s=0.8; beside --trajectory's keys, not the same argument twice.")
 @click.option("--duration", "duration_s", type=float, default=10.0, show_default=True, metavar="S",
               help="Simulated time (s).")
-@click.option("--mode", type=click.Choice(["sampled", "continuous"]), default="sampled", show_default=True,
+@click.option("--mode", type=click.Choice(choices(LoopMode)), default=LoopMode.SAMPLED.value, show_default=True,
               help="sampled: controller at --rate with zero-order hold through the mixer (a real flight). "
                    "continuous: controller at every integrator stage, adaptive states integrated with "
                    "the plant (reproducing chapter 4; slow).")
@@ -159,7 +159,7 @@ def _fmt(v) -> str:
 @click.option("--thrust", type=click.Choice(["commanded", "pilot"]), default="commanded", show_default=True,
               help="commanded: T = m |mu_d - g e3| (D.2); pilot: a simulated human holds altitude by "
                    "throttle (the flights' semi-automatic mode).")
-@click.option("--yaw", "yaw_mode", type=click.Choice(["thesis", "setpoint"]), default="thesis", show_default=True,
+@click.option("--yaw", "yaw_mode", type=click.Choice(choices(YawMode)), default=YawMode.THESIS.value, show_default=True,
               help="thesis: q_d3 = 0 (App. C, heading free); setpoint: track the reference's yaw.")
 @click.option("--offset", "initial_offset", callback=_parse_vec3, default=None, metavar="N,E,D",
               help="Initial position error: start at P_d(0) + offset (m).")

@@ -60,7 +60,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from sitl_ctl import metrics
-from sitl_ctl.control.registry import ControllerOptions
+from sitl_ctl.control.registry import ControllerOptions, LoopMode, choices
 from sitl_ctl.estimation.ecf import EcfParams
 from sitl_ctl.estimation.estimator import EstimatorParams, StateEstimator
 from sitl_ctl.frames import q_to_euler_rows
@@ -74,7 +74,7 @@ from sitl_ctl.sim.sensor_loop import GPS_DUE, POOL_LOW, RAW_IMU, RAW_MAG, advanc
 
 __all__ = ["SimError", "SimConfig", "SimResult", "PilotThrottle", "simulate", "euler_zyx"]
 
-MODES = ("sampled", "continuous")
+MODES = choices(LoopMode)
 ESTIMATORS = ("truth", "ecf")
 THRUST_SOURCES = ("commanded", "pilot")
 CONTINUOUS_SOLVERS = ("rk4", "LSODA", "Radau", "BDF", "DOP853", "RK45")
