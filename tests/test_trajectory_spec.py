@@ -259,6 +259,16 @@ def test_bad_spec_is_a_one_line_click_error_in_each_command(tmp_path, cmd, spec,
     assert "Traceback" not in r.output
 
 
+def test_simulate_reports_the_spec(tmp_path):
+    j = tmp_path / "s.json"
+    r = CliRunner().invoke(main, ["simulate", "--controller", "cascade", "--trajectory", "circle:radius=2,speed=1",
+                                  "--duration", "0.5", "--no-noise", "--json", str(j)])
+    assert r.exit_code == 0, r.output
+    assert "on circle:radius=2,speed=1, sampled" in r.output
+    d = json.loads(j.read_text())
+    assert d["trajectory"] == "circle" and d["reference_kwargs"] == {"radius_m": 2.0, "omega_rad_s": 0.5}
+
+
 def test_simulate_flies_the_spec(monkeypatch):
     import sitl_ctl.sim.closed_loop as cl
 

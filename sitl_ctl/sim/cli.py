@@ -204,7 +204,7 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
     if overlap:
         raise click.BadParameter(f"{', '.join(overlap)} already set by --trajectory {trajectory}", param_hint="--ref")
     ref_params = {**trajectory.kwargs, **ref_params}
-    trajectory = trajectory.name
+    trajectory_text, trajectory = str(trajectory), trajectory.name
     resolved = preset
     try:
         from sitl_ctl.control import registry
@@ -239,6 +239,7 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         "controller": controller,
         "gains": resolved,
         "trajectory": trajectory,
+        "reference_kwargs": ref_params,  # what --trajectory's keys and --ref made of it (SI)
         "duration_s": duration_s,
         "simulated_s": s.get("simulated_s"),
         "scored_axes": s.get("scored_axes"),  # NE with --thrust pilot (altitude is the pilot's)
@@ -269,9 +270,9 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         report["position_estimate_rms_m"] = s.get("position_estimate_rms_m")
 
     width = max(len(k) for k in report)
-    click.echo(f"sitl-ctl simulate: {controller} ({resolved}) on {trajectory}, {mode}")
+    click.echo(f"sitl-ctl simulate: {controller} ({resolved}) on {trajectory_text}, {mode}")
     for key, val in report.items():
-        if key in ("controller", "gains", "trajectory", "mode") or (key == "diverged_reason" and not val):
+        if key in ("controller", "gains", "trajectory", "reference_kwargs", "mode") or (key == "diverged_reason" and not val):
             continue
         click.echo(f"  {key:<{width}}  {_fmt(val)}")
 
