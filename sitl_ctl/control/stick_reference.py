@@ -52,12 +52,14 @@ from typing import Any, Mapping
 import numpy as np
 
 from sitl_ctl._jit import jit
+from sitl_ctl.control.registry import TrajectoryKind, trajectory_kind, trajectory_names
 from sitl_ctl.records import RcSample, ReferenceSample
 
 __all__ = ["STICK_NAMES", "StickParams", "StickReference", "StickError", "filter_step",
            "filter_matrices_expm", "stick_norm"]
 
-STICK_NAMES = ("sticks", "pilot")
+# The names that choose this reference (the registry holds them, with their aliases).
+STICK_NAMES = tuple(n for n in trajectory_names() if trajectory_kind(n) is TrajectoryKind.STICKS)
 
 # ArduPilot RCn_* defaults (RC_Channel.cpp) and ArduCopter's stick dead zone
 _RC_DEFAULTS = {"MIN": 1100.0, "TRIM": 1500.0, "MAX": 1900.0, "DZ": 20.0, "REVERSED": 0.0}
