@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-CONTROLLERS = ("four-step", "two-step", "cascade", "se3")
-TRAJECTORIES = ("hover", "step", "circle", "figure8", "waypoints")
+from sitl_ctl.cli_options import TrajectoryParam, controller_option, trajectory_epilog, trajectory_help
+from sitl_ctl.control.registry import DEFAULT_CONTROLLER, LoopMode, YawMode, choices
 
 
 def _floats(text: str, n: int | None, what: str) -> tuple[float, ...]:
@@ -115,18 +115,19 @@ def _fmt(v) -> str:
     return str(v)
 
 
-@click.command("simulate")
-@click.option("--controller", type=click.Choice(CONTROLLERS), default="two-step", show_default=True,
-              help="Position controller: the thesis's four-step (4.2) or two-step (4.3) law, or a baseline.")
+@click.command("simulate", epilog=trajectory_epilog(rc=False))
+@controller_option(DEFAULT_CONTROLLER.value,
+                   help="Position controller: the thesis's four-step (4.2) or two-step (4.3) law, or a baseline.")
 @click.option("--gains", "preset", metavar="PRESET", default=None,
               help="Gain preset name (sitl_ctl/data/gains) or TOML path; default: the controller's own.")
-@click.option("--trajectory", type=click.Choice(TRAJECTORIES), default="hover", show_default=True,
-              help="Reference P_d(t) (analytic derivatives to the 4th).")
+@click.option("--trajectory", type=TrajectoryParam(rc=False), default="hover", show_default=True,
+              help="Reference P_d(t) (analytic derivatives to the 4th): " + trajectory_help(rc=False))
 @click.option("--ref", "ref_params", multiple=True, callback=_parse_ref_params, metavar="KEY=VALUE",
-              help="Reference parameter (repeatable), e.g. --ref radius_m=2 --ref omega_rad_s=0.8.")
+              help="The reference's own keyword argument in SI units (repeatable), e.g. --ref radius_m=2 "
+                   "--ref omega_rad_s=0.8; beside --trajectory's keys, not the same argument twice.")
 @click.option("--duration", "duration_s", type=float, default=10.0, show_default=True, metavar="S",
               help="Simulated time (s).")
-@click.option("--mode", type=click.Choice(["sampled", "continuous"]), default="sampled", show_default=True,
+@click.option("--mode", type=click.Choice(choices(LoopMode)), default=LoopMode.SAMPLED.value, show_default=True,
               help="sampled: controller at --rate with zero-order hold through the mixer (a real flight). "
                    "continuous: controller at every integrator stage, adaptive states integrated with "
                    "the plant (reproducing chapter 4; slow).")
@@ -158,7 +159,7 @@ def _fmt(v) -> str:
 @click.option("--thrust", type=click.Choice(["commanded", "pilot"]), default="commanded", show_default=True,
               help="commanded: T = m |mu_d - g e3| (D.2); pilot: a simulated human holds altitude by "
                    "throttle (the flights' semi-automatic mode).")
-@click.option("--yaw", "yaw_mode", type=click.Choice(["thesis", "setpoint"]), default="thesis", show_default=True,
+@click.option("--yaw", "yaw_mode", type=click.Choice(choices(YawMode)), default=YawMode.THESIS.value, show_default=True,
               help="thesis: q_d3 = 0 (App. C, heading free); setpoint: track the reference's yaw.")
 @click.option("--offset", "initial_offset", callback=_parse_vec3, default=None, metavar="N,E,D",
               help="Initial position error: start at P_d(0) + offset (m).")
@@ -209,6 +210,11 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         else:
             estimator = "truth"
             note = "note: the estimator package is not available; the controller sees the true state"
+    overlap = sorted(set(trajectory.kwargs) & set(ref_params))
+    if overlap:
+        raise click.BadParameter(f"{', '.join(overlap)} already set by --trajectory {trajectory}", param_hint="--ref")
+    ref_params = {**trajectory.kwargs, **ref_params}
+    trajectory_text, trajectory = str(trajectory), trajectory.name
     resolved = preset
     try:
         from sitl_ctl.control import registry
@@ -243,6 +249,7 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         "controller": controller,
         "gains": resolved,
         "trajectory": trajectory,
+        "reference_kwargs": ref_params,  # what --trajectory's keys and --ref made of it (SI)
         "duration_s": duration_s,
         "simulated_s": s.get("simulated_s"),
         "scored_axes": s.get("scored_axes"),  # NE with --thrust pilot (altitude is the pilot's)
@@ -274,9 +281,9 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
 
     out = Report(json_path)
     width = max(len(k) for k in report)
-    out.echo(f"sitl-ctl simulate: {controller} ({resolved}) on {trajectory}, {mode}")
+    out.echo(f"sitl-ctl simulate: {controller} ({resolved}) on {trajectory_text}, {mode}")
     for key, val in report.items():
-        if key in ("controller", "gains", "trajectory", "mode") or (key == "diverged_reason" and not val):
+        if key in ("controller", "gains", "trajectory", "reference_kwargs", "mode") or (key == "diverged_reason" and not val):
             continue
         out.echo(f"  {key:<{width}}  {_fmt(val)}")
 
