@@ -11,16 +11,17 @@ import click
 
 from sitl_ctl import __version__
 
-# name -> "module:attribute" of a click.Command. One line per subcommand.
-COMMANDS: dict[str, str] = {
-    "inertia": "sitl_ctl.inertia:inertia_cmd",
-    "simulate": "sitl_ctl.sim.cli:simulate",
-    "compare": "sitl_ctl.compare:compare_cmd",
-    "plot": "sitl_ctl.plot:plot_cmd",
-    "replay": "sitl_ctl.replay.cli:replay_cmd",
-    "bench": "sitl_ctl.bench:bench_cmd",
-    "vehicle": "sitl_ctl.sim.vehicle_cli:vehicle_cmd",
-    "fly": "sitl_ctl.runtime.cli:fly",
+# name -> ("module:attribute" of a click.Command, its one-line summary). The summary lives
+# here so that `sitl-ctl --help` lists the commands without importing them (numba, pymavlink).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "fly": ("sitl_ctl.runtime.cli:fly", "Fly the semi-automatic mode over MAVLink (SITL, a Pixhawk, or the embedded vehicle)."),
+    "simulate": ("sitl_ctl.sim.cli:simulate", "Fly a controller offline on the thesis's quadrotor model."),
+    "compare": ("sitl_ctl.compare:compare_cmd", "Every controller on the same flights: a Markdown table."),
+    "replay": ("sitl_ctl.replay.cli:replay_cmd", "Replay a tlog through the estimator and controller."),
+    "plot": ("sitl_ctl.plot:plot_cmd", "The thesis's figure set from a run log (.npz)."),
+    "inertia": ("sitl_ctl.inertia:inertia_cmd", "Moment of inertia from a pendulum oscillation (2.10)."),
+    "vehicle": ("sitl_ctl.sim.vehicle_cli:vehicle_cmd", "Run the embedded vehicle alone (an ArduCopter SITL stand-in)."),
+    "bench": ("sitl_ctl.bench:bench_cmd", "Measure speed and timing against the goals."),
 }
 
 
@@ -32,8 +33,12 @@ class LazyGroup(click.Group):
         target = COMMANDS.get(name)
         if target is None:
             return None
-        module, attr = target.split(":")
+        module, attr = target[0].split(":")
         return getattr(importlib.import_module(module), attr)
+
+    def format_commands(self, ctx, formatter):
+        with formatter.section("Commands"):
+            formatter.write_dl([(name, COMMANDS[name][1]) for name in self.list_commands(ctx)])
 
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

@@ -365,7 +365,9 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
 
     Tasks: hover through gusts, a circle, a figure-8; conditions: nominal, plant inertia three
     times what the controllers are told, a steady 5 m/s wind. Progress goes to stderr, the
-    table to stdout. Example:
+    table to stdout.
+
+    Examples:
 
     \b
       sitl-ctl compare --duration 20 --jobs 2 --json compare.json

@@ -67,7 +67,7 @@ def vehicle_cmd(listen, lockstep, rate_hz, wind_m_s, wind_from_deg, seed, start,
     ALT_HOLD / GUIDED_NOGPS, arming, SET_MESSAGE_INTERVAL, parameters, RC override rules,
     motor passthrough). Stop with Ctrl-C.
 
-    Examples (two terminals):
+    Examples: (two terminals)
 
     \b
       sitl-ctl vehicle --listen tcpin:127.0.0.1:5760
