@@ -94,6 +94,8 @@ def load_csv(path: str | Path, angle_unit: str = "deg") -> tuple[np.ndarray, np.
         text = path.read_text()
     except OSError as exc:
         raise InertiaError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise InertiaError(f"{path}: not a text CSV (binary data; a tlog goes to --tlog)") from None
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise InertiaError(f"{path}: empty file (expected a header with columns time_s, angle)")

@@ -77,7 +77,11 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ParamError(f"{p}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
+    except IsADirectoryError:
+        raise ParamError(f"{p}: is a folder, not a TOML file") from None
+    except OSError as exc:
+        raise ParamError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ParamError(f"{p}: not valid TOML: {exc}") from None
 
 

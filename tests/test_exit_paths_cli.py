@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -112,3 +113,23 @@ def test_sighup_releases_and_keeps_the_logs(tmp_path):
 
     arrays, meta = runlog.load(tmp_path / "log" / "controller.npz")
     assert len(arrays["t_s"]) > 0 and meta["end_reason"] == "sighup"
+
+
+@pytest.mark.parametrize("content", [b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 8, bytes(4096),
+                                     np.random.default_rng(3).bytes(8192)])
+def test_replay_refuses_a_file_with_no_mavlink_frame(tmp_path, content):
+    p = tmp_path / "not-a.tlog"
+    p.write_bytes(content)
+    r = CliRunner().invoke(main, ["replay", str(p)])
+    assert r.exit_code == 1 and "no MAVLink frame" in r.output and "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("args, says", [
+    (["simulate", "--duration", "1e8"], "--duration"),
+    (["simulate", "--gains", "{tmp}"], "is a folder, not a TOML file"),
+    (["inertia", "--mass", "0.5", "--arm", "0.1", "--csv", "{tmp}/bin.csv"], "not a text CSV"),
+])
+def test_wrong_kinds_of_input_are_one_line_errors(tmp_path, args, says):
+    (tmp_path / "bin.csv").write_bytes(np.random.default_rng(4).bytes(2048))
+    r = CliRunner().invoke(main, [a.format(tmp=tmp_path) for a in args])
+    assert r.exit_code != 0 and says in r.output and "Traceback" not in r.output, r.output

@@ -727,6 +727,9 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
     out = Report(json_path)
     log = res.pop("_runlog", None)
     r = res["reader"]
+    if res["messages"] == 0:
+        raise click.ClickException(f"{tlog}: no MAVLink frame in {r['skipped_bytes']} bytes: not a telemetry log "
+                                   "(a tlog as MAVProxy or sitl-ctl fly writes it)")
     out.echo(f"{tlog}: {res['messages']} messages over {res['log_duration_s']:.1f} s of log, "
              f"replayed in {res['wall_s']:.3f} s ({res['realtime_factor'] or 0:.0f}x real time, "
              f"{res['msgs_per_s'] or 0:,.0f} msg/s; first tick {res['first_tick_s'] * 1e3:.0f} ms "

@@ -24,6 +24,9 @@ def _floats(text: str, n: int | None, what: str) -> tuple[float, ...]:
     return vals
 
 
+MAX_DURATION_S = 7200.0  # two simulated hours
+
+
 def _parse_inertia_change(ctx, param, value):
     """T:IX,IY,IZ -> (t, Ix, Iy, Iz)."""
     if value is None:
@@ -190,8 +193,9 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
     from sitl_ctl.extras import require
     from sitl_ctl.outpaths import Report, check_dir, check_file
 
-    if not (math.isfinite(duration_s) and duration_s > 0):
-        raise click.BadParameter(f"must be > 0 s, got {duration_s}", param_hint="--duration")
+    if not (math.isfinite(duration_s) and 0 < duration_s <= MAX_DURATION_S):
+        raise click.BadParameter(f"must be in (0, {MAX_DURATION_S:g}] s (a run is held in memory), got {duration_s}",
+                                 param_hint="--duration")
     if plot_dir is not None:
         require("matplotlib", "--plot")
     if mode == "continuous" and solver != "rk4":
