@@ -180,7 +180,7 @@ def bench_estimators(n: int) -> dict[str, Any]:
 
 def _period_frames(seconds: float, rate_hz: float) -> list[bytes]:
     """MAVLink bytes arriving in each control period of an autopilot stream (synthetic)."""
-    from sitl_ctl.replay.cli import synthetic_tlog
+    from sitl_ctl.replay.engine import synthetic_tlog
     from sitl_ctl.replay.tlog import TlogReader
 
     with tempfile.TemporaryDirectory(prefix="sitl_ctl_tick_") as tmp:
@@ -268,7 +268,7 @@ def bench_replay(minutes: float, workdir: Path) -> dict[str, Any]:
     attitude 2 x 100 Hz, position 50 Hz, RC, GPS, heartbeat), ticking the default pipeline
     (two-step, angles) at 100 Hz; beside it pymavlink's raw parse of the same file, and our
     reader alone (the part of the replay that is parsing)."""
-    from sitl_ctl.replay.cli import consumed_types, replay_file, synthetic_tlog
+    from sitl_ctl.replay.engine import consumed_types, replay_file, synthetic_tlog
     from sitl_ctl.replay.tlog import TlogReader, pymavlink_parse_rate
 
     path = workdir / "bench_synthetic.tlog"
@@ -470,22 +470,6 @@ def format_table(r: dict) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (str, int, bool)) or x is None:
-        return x
-    return str(x)
-
-
 @click.command("bench")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write every figure measured as JSON to this file ('-': stdout, the table then to stderr).")
@@ -507,11 +491,11 @@ def bench_cmd(json_path: Path | None, quick: bool, loop_seconds: float | None) -
       sitl-ctl bench --quick
       sitl-ctl bench --json bench.json
     """
-    from sitl_ctl.outpaths import Report, check_file
+    from sitl_ctl.outpaths import Report, check_file, jsonable
 
     check_file(json_path, "--json")
     out = Report(json_path)
     out.echo("sitl-ctl bench" + (" --quick" if quick else "") + ": measuring (the machine should be otherwise idle) ...")
     result = run_bench(quick=quick, loop_seconds=loop_seconds, echo=out.echo)
     out.echo(format_table(result))
-    out.write_json(json.dumps(_jsonable(result), indent=2))
+    out.write_json(json.dumps(jsonable(result), indent=2))

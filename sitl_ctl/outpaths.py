@@ -1,10 +1,14 @@
-"""Output paths checked before any work: a flight or a long simulation must not end in a
-traceback because its --json, --plot or --save target cannot be written."""
+"""Where a command's output goes: paths checked before any work (a flight or a long
+simulation must not end in a traceback because its --json, --plot or --save target cannot be
+written), JSON made of plain values, and ``--json -`` meaning stdout in every command."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import Any
 
 import click
+import numpy as np
 
 
 class BadInput(click.ClickException):
@@ -46,6 +50,25 @@ def check_dir(path: str | Path | None, option: str) -> None:
         probe.unlink()
     except (OSError, ValueError) as exc:
         raise BadInput(f"{option}: cannot write into {p}: {getattr(exc, 'strerror', None) or exc}") from None
+
+
+def jsonable(x: Any) -> Any:
+    """``x`` as plain JSON values: numpy scalars and arrays to numbers and lists, non-finite
+    numbers to null (JSON has no NaN), keys to strings; keys starting with "_" are private
+    (in-memory results such as a run log) and left out; anything else as its str()."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items() if not str(k).startswith("_")}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (str, int, bool)) or x is None:
+        return x
+    return str(x)
 
 
 class Report:

@@ -203,7 +203,7 @@ def _same_row(a: dict, b: dict) -> None:
 
 
 def _stream(seconds: float, tmp_path):
-    from sitl_ctl.replay.cli import synthetic_tlog
+    from sitl_ctl.replay.engine import synthetic_tlog
     from sitl_ctl.replay.tlog import TlogReader
 
     path = tmp_path / "s.tlog"

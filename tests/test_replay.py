@@ -300,7 +300,7 @@ def _check_identical(res, out):
 
 
 def test_replay_of_a_lockstep_fly_session_reproduces_every_command(lockstep_fly):
-    from sitl_ctl.replay.cli import replay_file
+    from sitl_ctl.replay.engine import replay_file
 
     _check_identical(lockstep_fly, replay_file(lockstep_fly.tlog))
 
@@ -310,7 +310,7 @@ def test_replay_of_a_wall_clock_fly_session_reproduces_every_command(tmp_path):
     """On the wall clock the tick times are the tlog stamps of the commands (the session
     stamps each command with its tick's wake time, possibly before the messages read in
     that tick: out-of-order stamps the reader keeps as they are). Rates output, four-step."""
-    from sitl_ctl.replay.cli import replay_file
+    from sitl_ctl.replay.engine import replay_file
 
     res = _fly(tmp_path, "wall", controller="four-step", output="rates")
     out = replay_file(res.tlog)
@@ -318,7 +318,7 @@ def test_replay_of_a_wall_clock_fly_session_reproduces_every_command(tmp_path):
 
 
 def test_replay_with_another_controller_differs_and_says_by_how_much(lockstep_fly):
-    from sitl_ctl.replay.cli import replay_file
+    from sitl_ctl.replay.engine import replay_file
 
     out = replay_file(lockstep_fly.tlog, overrides={"controller": "se3"})
     assert out["recorded_commands"] == lockstep_fly.ticks
@@ -368,7 +368,7 @@ def test_replay_cli_json_plot_and_save_on_a_damaged_fly_log(tmp_path, lockstep_f
 
 def test_replay_of_an_autopilot_log_ticks_at_the_rate_and_logs_its_attitude(tmp_path):
     from sitl_ctl import runlog
-    from sitl_ctl.replay.cli import replay_file, synthetic_tlog
+    from sitl_ctl.replay.engine import replay_file, synthetic_tlog
 
     path = tmp_path / "ap.tlog"
     synthetic_tlog(path, 3.0)
@@ -388,7 +388,7 @@ def test_gcs_log_without_quaternion_or_local_position_is_replayed_from_derived_s
     GLOBAL_POSITION_INT; the replay derives the pipeline's ATTITUDE_QUATERNION (2.28) and
     LOCAL_POSITION_NED (flat earth about the first fix) from them."""
     from sitl_ctl.frames import euler_to_q
-    from sitl_ctl.replay.cli import replay_file, synthetic_tlog
+    from sitl_ctl.replay.engine import replay_file, synthetic_tlog
 
     path = tmp_path / "gcs.tlog"
     synthetic_tlog(path, 4.0, att_hz=10.0, streams="gcs")
@@ -424,7 +424,7 @@ def test_log_without_what_the_pipeline_needs_says_so(tmp_path):
 
 def test_attitude_difference_is_the_rotation_angle():
     from sitl_ctl.frames import euler_to_q
-    from sitl_ctl.replay.cli import attitude_difference_deg
+    from sitl_ctl.replay.engine import attitude_difference_deg
 
     q = np.array([euler_to_q(0.1, -0.2, 1.0), euler_to_q(0.0, 0.0, 3.0)])
     q_ap = np.array([euler_to_q(0.1, -0.2, 1.0 + np.radians(2.0)), -euler_to_q(0.0, 0.0, 3.0)])
@@ -459,7 +459,7 @@ def test_decoded_message_internals_match_pymavlink(tmp_path):
 
 def test_garbled_but_crc_valid_values_never_crash_the_replay(tmp_path):
     """NaN, infinities and extremes in every field the pipeline reads, in good frames."""
-    from sitl_ctl.replay.cli import replay_file, synthetic_tlog
+    from sitl_ctl.replay.engine import replay_file, synthetic_tlog
 
     rng = np.random.default_rng(11)
     path = tmp_path / "g.tlog"

@@ -232,7 +232,7 @@ def test_fly_sticks_moves_north_by_the_integrated_distance_then_holds(tmp_path):
 
     from sitl_ctl import runlog
     from sitl_ctl.cli import main
-    from sitl_ctl.replay.cli import replay_file
+    from sitl_ctl.replay.engine import replay_file
 
     js = tmp_path / "fly.json"
     with wall_limit(120):

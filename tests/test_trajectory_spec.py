@@ -329,7 +329,7 @@ def test_fly_a_spec_then_replay_it_and_override_it(tmp_path):
     assert r.exit_code == 0, r.output + str(r.exception)
     d = json.loads(js.read_text())
     assert d["trajectory"] == "circle" and d["end_reason"] == "duration"
-    from sitl_ctl.replay.cli import replay_file
+    from sitl_ctl.replay.engine import replay_file
 
     tlog = d["tlog"]
     same = replay_file(tlog)
