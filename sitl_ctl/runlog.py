@@ -25,11 +25,18 @@ Standard keys (all optional except ``t_s``; units and frames in the names):
 
 Rows are appended as dicts; a key absent on some ticks is NaN there, so a crash mid-run
 still leaves rectangular arrays (``save`` is safe to call at any time).
+
+A long-running writer (a flight) also calls ``checkpoint`` about once a second: the rows since
+the last one are appended to ``<log>.partial`` as one raw float64 block behind a small JSON
+header (no compression, no rewrite of what is already there, so its cost does not grow with
+the flight). If the process dies before the final ``save`` (SIGKILL, power), ``load`` reads
+the partial file instead: at most the last second is lost.
 """
 from __future__ import annotations
 
 import json
 import os
+import struct
 import tempfile
 from pathlib import Path
 from typing import Any, Mapping
@@ -43,6 +50,7 @@ class RunLog:
         self._cols: dict[str, list] = {}
         self._shapes: dict[str, tuple[int, ...]] = {}
         self._n = 0
+        self._checkpointed = 0  # rows already in the partial file
 
     def __len__(self) -> int:
         return self._n
@@ -70,8 +78,28 @@ class RunLog:
             out[key] = np.array(col, dtype=float).reshape((len(col),) + shape) if col else np.zeros((0,) + shape)
         return out
 
+    def checkpoint(self, path: str | Path) -> int:
+        """Append the rows since the last checkpoint to ``partial_path(path)``; returns how
+        many. Each block: 8-byte little-endian header length, the JSON header (meta, keys and
+        shapes, rows), then rows x width float64 (C order, keys in header order)."""
+        a, b = self._checkpointed, self._n
+        if b <= a:
+            return 0
+        keys = list(self._cols)
+        blocks = []
+        for k in keys:
+            shape = self._shapes[k]
+            blocks.append(np.asarray(self._cols[k][a:b], dtype=float).reshape(b - a, -1 if shape else 1))
+        header = json.dumps({"meta": self.meta, "keys": [[k, list(self._shapes[k])] for k in keys], "rows": b - a},
+                            default=str).encode()
+        with open(partial_path(path), "ab") as fh:
+            fh.write(struct.pack("<Q", len(header)) + header + np.hstack(blocks).tobytes())
+        self._checkpointed = b
+        return b - a
+
     def save(self, path: str | Path) -> Path:
-        """Write atomically (temp file + rename): a reader never sees half a log."""
+        """Write atomically (temp file + rename): a reader never sees half a log. The partial
+        file of ``checkpoint``, if any, is removed once the whole log is safely written."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays = self.arrays()
@@ -83,12 +111,63 @@ class RunLog:
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+        partial_path(path).unlink(missing_ok=True)
         return path
 
 
+def partial_path(path: str | Path) -> Path:
+    """Where ``checkpoint`` appends: ``controller.npz`` -> ``controller.npz.partial``."""
+    path = Path(path)
+    return path.with_name(path.name + ".partial")
+
+
+def _load_partial(part: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The rows of a partial file (a torn last block is dropped), keys that appear late
+    filled with NaN before they appear, as ``RunLog`` does."""
+    buf = part.read_bytes()
+    pieces: list[tuple[int, dict[str, np.ndarray]]] = []
+    shapes: dict[str, tuple[int, ...]] = {}
+    meta: dict[str, Any] = {}
+    i = 0
+    while i + 8 <= len(buf):
+        (hlen,) = struct.unpack_from("<Q", buf, i)
+        if i + 8 + hlen > len(buf):
+            break
+        try:
+            head = json.loads(buf[i + 8:i + 8 + hlen])
+            rows = int(head["rows"])
+            keys = [(k, tuple(sh)) for k, sh in head["keys"]]
+        except (ValueError, KeyError, TypeError):
+            break
+        width = sum(int(np.prod(sh)) if sh else 1 for _k, sh in keys)
+        start, end = i + 8 + hlen, i + 8 + hlen + rows * width * 8
+        if end > len(buf):
+            break  # torn by the kill: everything before it stands
+        mat = np.frombuffer(buf[start:end], dtype="<f8").reshape(rows, width)
+        cols, c = {}, 0
+        for k, sh in keys:
+            w = int(np.prod(sh)) if sh else 1
+            cols[k] = mat[:, c:c + w].reshape((rows,) + sh) if sh else mat[:, c].copy()
+            shapes[k] = sh
+            c += w
+        pieces.append((rows, cols))
+        meta = head.get("meta", {})
+        i = end
+    arrays = {}
+    for k, sh in shapes.items():
+        arrays[k] = np.concatenate([cols[k] if k in cols else np.full((n,) + sh, np.nan) for n, cols in pieces]
+                                   ) if pieces else np.zeros((0,) + sh)
+    meta = dict(meta, partial=True)
+    return arrays, meta
+
+
 def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """(arrays, meta) of a saved run log."""
-    with np.load(Path(path), allow_pickle=False) as data:
+    """(arrays, meta) of a saved run log; of its checkpoints (``meta["partial"]`` True) when
+    the writer died before saving it."""
+    path = Path(path)
+    if not path.exists() and partial_path(path).exists():
+        return _load_partial(partial_path(path))
+    with np.load(path, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files if k != "meta"}
         meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
     return arrays, meta

@@ -133,3 +133,52 @@ def test_wrong_kinds_of_input_are_one_line_errors(tmp_path, args, says):
     (tmp_path / "bin.csv").write_bytes(np.random.default_rng(4).bytes(2048))
     r = CliRunner().invoke(main, [a.format(tmp=tmp_path) for a in args])
     assert r.exit_code != 0 and says in r.output and "Traceback" not in r.output, r.output
+
+
+def _fly_until_engaged(tmp_path, *args):
+    proc = subprocess.Popen([sys.executable, "-c", "from sitl_ctl.cli import main; main()", "fly", "--log-dir", "log",
+                             *args], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    for line in proc.stderr:  # the status line starts once engaged
+        if line.startswith("t ") or time.monotonic() > deadline:
+            break
+    return proc
+
+
+@pytest.mark.slow
+def test_sigkill_leaves_the_configuration_and_all_but_the_last_second(tmp_path):
+    from sitl_ctl import runlog
+
+    proc = _fly_until_engaged(tmp_path, "--duration", "60")
+    try:
+        time.sleep(3.0)
+        proc.kill()
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = tmp_path / "log"
+    s = json.loads((log / "session.json").read_text())
+    assert s["end_reason"] is None and "did not finish" in s["detail"] and s["pipeline"]["controller"] == "two-step"
+    assert not (log / "controller.npz").exists() and (log / "controller.npz.partial").exists()
+    arrays, meta = runlog.load(log / "controller.npz")  # read from the checkpoints
+    assert meta["partial"] and meta["kind"] == "fly" and len(arrays["t_s"]) >= 100
+    assert np.all(np.diff(arrays["t_s"]) > 0)
+    r = CliRunner().invoke(main, ["fly", "--log-dir", str(log), "--duration", "1"])
+    assert r.exit_code == 2 and "already holds a flight" in r.output  # the remains are not overwritten
+
+
+@pytest.mark.slow
+def test_a_stalled_loop_disengages(tmp_path):
+    proc = _fly_until_engaged(tmp_path, "--duration", "60", "--no-lockstep")
+    try:
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGCONT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == EXIT_FAILSAFE, out + err
+    assert "ended: stalled (our loop stalled for" in out

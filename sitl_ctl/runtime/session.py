@@ -27,6 +27,7 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -53,6 +54,7 @@ class EndReason(str, Enum):
     SIGINT = "sigint"
     SIGTERM = "sigterm"
     SIGHUP = "sighup"  # the terminal or SSH session closed
+    STALLED = "stalled"  # our own loop did not run for longer than the stale limit
     SIGQUIT = "sigquit"
     HEARTBEAT_LOST = "heartbeat_lost"
     STALE_STREAM = "stale_stream"
@@ -75,12 +77,13 @@ EXIT_CODES: dict[EndReason, int] = {
     EndReason.PREFLIGHT_FAILED: EXIT_NOT_STARTED, EndReason.NOT_ENGAGED: EXIT_NOT_STARTED,
     EndReason.HEARTBEAT_LOST: EXIT_FAILSAFE, EndReason.STALE_STREAM: EXIT_FAILSAFE, EndReason.NAN: EXIT_FAILSAFE,
     EndReason.EXCEPTION: EXIT_FAILSAFE, EndReason.TRACKING_ERROR: EXIT_FAILSAFE, EndReason.LINK_LOST: EXIT_FAILSAFE,
+    EndReason.STALLED: EXIT_FAILSAFE,
     EndReason.SIGINT: EXIT_INTERRUPTED, EndReason.SIGTERM: EXIT_INTERRUPTED, EndReason.SIGHUP: EXIT_INTERRUPTED,
     EndReason.SIGQUIT: EXIT_INTERRUPTED,
 }
 
 # What a session writes into its log directory; a directory holding any of them is a flight.
-LOG_FILES = ("flight.tlog", "controller.npz", "session.json")
+LOG_FILES = ("flight.tlog", "controller.npz", "controller.npz.partial", "session.json")
 
 
 def claim_log_dir(path: Path, overwrite: bool = False) -> Path:
@@ -543,6 +546,10 @@ class Session:
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
         claim_log_dir(self.log_dir, self.opts.overwrite)
+        self._checkpoint_every = max(1, int(round(self.cfg.rate_hz)))
+        # Written now so that a session killed outright still leaves its configuration.
+        self.log.meta.update({"kind": "fly", "pipeline": self.cfg.to_dict(), "tlog": str(self.tlog_path)})
+        self._write_summary(None, "running (a session that did not finish: killed, or the machine stopped)", {})
         self.ticker = (LockstepTicker(self.cfg.rate_hz, timeout_s=self.opts.lockstep_timeout_s) if self.lockstep
                        else WallClockTicker(self.cfg.rate_hz))
         reader_fd = None
@@ -665,7 +672,14 @@ class Session:
                     break
                 vt_sent = self.t_vehicle_s
             else:
+                prev_wake = ticker.wake_s
                 await ticker.wait()
+                # Our own process stalled (SIGSTOP, swap, a blocking call): what it drains now
+                # looks fresh but the commands it sent meanwhile were stale.
+                if ticker.wake_s - prev_wake > opts.stale_s:
+                    self.stop(EndReason.STALLED, f"our loop stalled for {ticker.wake_s - prev_wake:.3f} s "
+                                                 f"(> {opts.stale_s:g} s)")
+                    break
             self._ingest()
             # failsafes that do not need the tick
             # Lost = nothing for heartbeat_timeout_s past the due time of the next 1 Hz beat.
@@ -719,6 +733,8 @@ class Session:
             row["loop.compute_s"] = t_sent - ticker.wake_s
             row["loop.tick_wall_s"] = t_tick
             self.log.append(row)
+            if self.ticks % self._checkpoint_every == 0:
+                self.log.checkpoint(self.runlog_path)  # a killed session loses at most ~1 s of rows
             elapsed = row["t_s"] - pipe.t_engage_s
             age_gps = res.state.ages_s.get("gps", 0.0) if self.cfg.estimator == "ecf" else 0.0
             if age_gps > opts.gps_stale_s:
@@ -776,6 +792,14 @@ class Session:
         except Exception as exc:  # a dead link: nothing more can be sent
             self.detail += f" (release interrupted: {type(exc).__name__}: {exc})"
 
+    def _write_summary(self, end_reason: str | None, detail: str, loop_summary: dict) -> None:
+        """session.json, atomically (temp file + rename)."""
+        path = self.log_dir / "session.json"
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps({"pipeline": self.cfg.to_dict(), "end_reason": end_reason, "detail": detail,
+                                   "loop": loop_summary, "preflight": self.preflight}, indent=2, default=str))
+        os.replace(tmp, path)
+
     def _finish(self) -> SessionResult:
         from sitl_ctl.metrics import tracking_summary
 
@@ -804,9 +828,7 @@ class Session:
             tracking = {k: None for k in ("rmse_position_m", "final_position_error_m", "max_position_error_m",
                                           "max_tilt_deg")}
             tracking.update({"saturation_fraction": 0.0, "diverged": False, "duration_s": 0.0})
-        (self.log_dir / "session.json").write_text(json.dumps(
-            {"pipeline": self.cfg.to_dict(), "end_reason": reason.value, "detail": self.detail,
-             "loop": loop_summary, "preflight": self.preflight}, indent=2, default=str))
+        self._write_summary(reason.value, self.detail, loop_summary)
         veh = self.link.vehicle.describe() if self.link is not None and self.link.vehicle is not None else ""
         return SessionResult(reason.value, self.detail, loop_summary, tracking, str(self.tlog_path),
                              str(self.runlog_path), str(self.log_dir), self.ticks, self.releases_sent, veh,
