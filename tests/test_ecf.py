@@ -20,11 +20,14 @@ from sitl_ctl.records import ImuSample, MagSample
 
 DEG = math.pi / 180.0
 SP = SensorParams()
+# These tests run the filter alone, on the sensor model's world: its field is configured, as a
+# user without GPS would (the estimator's own WMM look-up is tested in test_magfield.py).
+FIELD = SP.field_ned_gauss
 
 
 def run_filter(data, params=None, settle_s=5.0):
     """Feed a sensor_run through the shell; return (total error deg (n,), tilt error deg (n,), filter)."""
-    f = E.ExplicitComplementaryFilter(params or E.EcfParams())
+    f = E.ExplicitComplementaryFilter(params or E.EcfParams(mag_field_ned=FIELD))
     mag_t, mag = data["mag_t"], data["mag"]
     j = 0
     err, tilt = np.full(len(data["t"]), np.nan), np.full(len(data["t"]), np.nan)
@@ -49,7 +52,7 @@ def accel_tilt_deg(sp=SP):
     return math.degrees(math.atan(math.hypot(*sp.accel_bias_m_s2[:2]) / 9.81))
 
 
-TAN_I = math.tan(math.atan2(SP.mag_field_ned_gauss[2], math.hypot(*SP.mag_field_ned_gauss[:2])))
+TAN_I = math.tan(math.atan2(SP.field_ned_gauss[2], math.hypot(*SP.field_ned_gauss[:2])))
 
 
 # --- the synthetic truth itself ---------------------------------------------------------
@@ -199,7 +202,7 @@ def test_large_tilt_and_yaw_wrap(kind):
 
 def test_initialisation_from_first_samples():
     data = sensor_run("figure8", 0.5, SP, np.random.default_rng(5))
-    f = E.ExplicitComplementaryFilter()
+    f = E.ExplicitComplementaryFilter(E.EcfParams(mag_field_ned=FIELD))
     f.update_mag(MagSample(0.0, data["mag"][0]))
     f.update_imu(ImuSample(0.0, data["gyro"][0], data["accel"][0]))
     assert f.initialised
@@ -208,12 +211,12 @@ def test_initialisation_from_first_samples():
     # the magnetometer's horizontal direction
     e0 = math.degrees(np.linalg.norm(q_log(qerr(data["q_true"][0], f.q))))
     eps_acc = accel_tilt_deg() + math.degrees(3 * SP.accel_noise_std_m_s2 / 9.81)
-    eps_mag = math.degrees(3 * SP.mag_noise_std_gauss / math.hypot(*SP.mag_field_ned_gauss[:2]))
+    eps_mag = math.degrees(3 * SP.mag_noise_std_gauss / math.hypot(*SP.field_ned_gauss[:2]))
     assert e0 < eps_acc * (1 + TAN_I) + eps_mag
 
 
 def test_waits_for_magnetometer_then_initialises_without():
-    f = E.ExplicitComplementaryFilter(E.EcfParams(init_wait_mag_s=0.1))
+    f = E.ExplicitComplementaryFilter(E.EcfParams(mag_field_ned=FIELD, init_wait_mag_s=0.1))
     acc = np.array([0, 0, -9.81])
     assert not f.update_imu(ImuSample(0.0, np.zeros(3), acc))
     assert not f.update_imu(ImuSample(0.05, np.zeros(3), acc)) and not f.initialised
@@ -224,9 +227,9 @@ def test_waits_for_magnetometer_then_initialises_without():
 def test_mag_off_and_deweighted():
     sp = dataclasses.replace(SP, gyro_bias_rad_s=(0.0, 0.0, 0.02), gyro_bias_random_walk_rad_s_sqrt_s=0.0)
     data = sensor_run("hover", 10.0, sp, np.random.default_rng(6))
-    _, tilt_off, f_off = run_filter(data, E.EcfParams(mag_mode="off"), settle_s=3.0)
+    _, tilt_off, f_off = run_filter(data, E.EcfParams(mag_field_ned=FIELD, mag_mode="off"), settle_s=3.0)
     err_on, _, _ = run_filter(data, settle_s=8.0)
-    err_weak, _, _ = run_filter(data, E.EcfParams(k_mag=0.2), settle_s=8.0)
+    err_weak, _, _ = run_filter(data, E.EcfParams(mag_field_ned=FIELD, k_mag=0.2), settle_s=8.0)
     # off: roll/pitch still right, heading drifts with the z bias (0.02 rad/s * 10 s = 11 deg)
     assert rms(tilt_off) < accel_tilt_deg() + 0.1
     q_end = data["q_true"][-1]
@@ -240,7 +243,7 @@ def test_mag_off_and_deweighted():
 
 def test_bad_samples_rejected_counted_and_harmless():
     data = sensor_run("hover", 8.0, SP, np.random.default_rng(7), mag_every_imu=True)
-    f = E.ExplicitComplementaryFilter()
+    f = E.ExplicitComplementaryFilter(E.EcfParams(mag_field_ned=FIELD))
     g = 9.81
     bad_accels = [np.array([np.nan, 0, 0]), np.zeros(3), np.array([0, 0, -100 * g]), np.array([np.inf, 0, 0]),
                   np.array([0, 0, -0.3 * g])]
@@ -281,7 +284,7 @@ def test_bad_samples_rejected_counted_and_harmless():
 
 
 def test_first_samples_bad_do_not_initialise():
-    f = E.ExplicitComplementaryFilter()
+    f = E.ExplicitComplementaryFilter(E.EcfParams(mag_field_ned=FIELD))
     f.update_mag(MagSample(0.0, np.array([0.0, 0.0, 0.0])))
     assert not f.update_imu(ImuSample(0.0, np.zeros(3), np.zeros(3)))
     assert not f.update_imu(ImuSample(0.01, np.zeros(3), np.array([np.nan, 0, 0])))

@@ -72,7 +72,8 @@ def test_truth_pass_through_and_ages():
 def run_pipeline(kind, duration_s, sp=SP, seed=0, v_ned=(1.0, -0.5, 0.0), params=None, gps_until_s=math.inf,
                  physics_dt=1e-3, every=10):
     """Sensors at their rates on an attitude trajectory moving at constant velocity."""
-    est = StateEstimator("ecf", params, home=sp.home)
+    # the estimator looks the field up in the WMM at home, on the simulated world's date
+    est = StateEstimator("ecf", dataclasses.replace(params or EstimatorParams(), mag_year=sp.mag_year), home=sp.home)
     sm = SensorModel(sp, np.random.default_rng(seed))
     v = np.asarray(v_ned, float)
     rows = []
@@ -104,7 +105,7 @@ def test_ecf_pipeline_attitude_position_omega_and_ages():
     sig_ga = math.sqrt(2) * SP.gps_vel_noise_std_m_s[0] / T * math.sqrt(a_aid / (2 - a_aid))
     sig_dir = math.degrees(sig_ga / 9.81) * math.sqrt(2)
     eps_a = math.degrees(math.atan(math.hypot(*SP.accel_bias_m_s2[:2]) / 9.81))
-    tan_i = SP.mag_field_ned_gauss[2] / math.hypot(*SP.mag_field_ned_gauss[:2])
+    tan_i = SP.field_ned_gauss[2] / math.hypot(*SP.field_ned_gauss[:2])
     e_aided = rms([att_err_deg(x[6:10], s.q) for _, x, s in late])
     print(f"pipeline attitude RMS: plain [27] {rms([att_err_deg(x[6:10], s.q) for t, x, s in rows_plain if t > 5.0]):.3f} deg, "
           f"GPS-aided {e_aided:.3f} deg (bound {sig_dir + eps_a * (1 + tan_i):.2f})")
@@ -209,7 +210,7 @@ def ours_and_ahrs(kind, sp, seed, duration_s=20.0, settle_s=5.0):
     out = {}
     q_start = None
     for mode in ("horizontal", "full"):
-        f = ExplicitComplementaryFilter(EcfParams(mag_mode=mode))
+        f = ExplicitComplementaryFilter(EcfParams(mag_mode=mode, mag_field_ned=sp.field_ned_gauss))
         qs = np.empty_like(d["q_true"])
         for k, t in enumerate(d["t"]):
             f.update_mag(MagSample(t, d["mag"][k]))
@@ -219,7 +220,7 @@ def ours_and_ahrs(kind, sp, seed, duration_s=20.0, settle_s=5.0):
                 q_start = f.q.copy()
         e = [att_err_deg(q, e) for q, e in zip(d["q_true"][keep], qs[keep])]
         out[mode] = (rms(e), max(e))
-    P = _p_ned_from_ahrs(sp.mag_field_ned_gauss)
+    P = _p_ned_from_ahrs(sp.field_ned_gauss)
     mah = Mahony(gyr=d["gyro"], acc=d["accel"], mag=d["mag"], frequency=sp.imu_rate_hz, k_P=1.0, k_I=0.3,
                  q0=qmul(qinv(P), q_start))
     qa = np.array([qmul(P, q) for q in mah.Q])
@@ -268,7 +269,7 @@ def test_quadrotor_figure8_accelerometer_sees_thrust_only():
              "aided": EstimatorParams()}
     tilt, total = {}, {}
     for name, params in cases.items():
-        est = StateEstimator("ecf", params, home=SP.home)
+        est = StateEstimator("ecf", dataclasses.replace(params, mag_year=SP.mag_year), home=SP.home)
         sm = SensorModel(SP, np.random.default_rng(3))
         errs, tots = [], []
         for k in range(int(20 * SP.imu_rate_hz)):

@@ -36,7 +36,7 @@ def test_specific_force_and_field_rotate_by_R_of_Q():
         np.testing.assert_allclose(s.accel_m_s2, R_ib(q) @ (a - G * np.array([0, 0, 1.0])), atol=1e-12)
         np.testing.assert_allclose(s.gyro_rad_s, w, atol=1e-15)
         mg = m.mag(0.01 * k, x)
-        np.testing.assert_allclose(mg.field_body, R_ib(q) @ np.array(SensorParams().mag_field_ned_gauss), atol=1e-12)
+        np.testing.assert_allclose(mg.field_body, R_ib(q) @ np.array(SensorParams().field_ned_gauss), atol=1e-12)
 
 
 def test_inputs_not_modified():
@@ -137,9 +137,16 @@ def test_seeded_is_deterministic():
 
 
 def test_default_field_is_the_wmm_at_thunder_bay():
+    # ahrs is an independent WMM implementation; for 2018 it has the original WMM2015
+    # coefficients, pygeomag the out-of-cycle WMM2015v2 (2019): they differ by tens of nT.
     ahrs_utils = pytest.importorskip("ahrs.utils")
     w = ahrs_utils.WMM(latitude=48.42, longitude=-89.26, height=0.2, date=datetime.date(2018, 6, 1))
-    np.testing.assert_allclose(np.array(SensorParams().mag_field_ned_gauss) * 1e5, [w.X, w.Y, w.Z], atol=1.0)
+    np.testing.assert_allclose(np.array(SensorParams().field_ned_gauss) * 1e5, [w.X, w.Y, w.Z], atol=100.0)
+    assert SensorParams(mag_field_ned_gauss=(0.2, 0.0, 0.4)).field_ned_gauss == (0.2, 0.0, 0.4)  # config wins
+    # the field follows the simulated home: Canberra is another place
+    canberra = SensorParams(home_lat_deg=-35.363261, home_lon_deg=149.165230, home_alt_m=584.0, mag_year=2026.9)
+    d = math.degrees(math.atan2(canberra.field_ned_gauss[1], canberra.field_ned_gauss[0]))
+    assert 12.0 < d < 13.5 and canberra.field_ned_gauss[2] < 0  # east declination, field points up
 
 
 def test_params_toml_and_validation(tmp_path):
@@ -202,7 +209,7 @@ def _reference_stream(params, rng, n_steps, dt):
         if t >= nxt["mag"] - 1e-9:
             mark("mag", t), record(t, x)
             nz = rng.standard_normal(3) * params.mag_noise_std_gauss
-            out.append(("mag", t, R(x[6:10]) @ np.array(params.mag_field_ned_gauss) + nz))
+            out.append(("mag", t, R(x[6:10]) @ np.array(params.field_ned_gauss) + nz))
         if t >= nxt["gps"] - 1e-9:
             mark("gps", t), record(t, x)
             tf = t - params.gps_latency_s

@@ -100,8 +100,11 @@ class EcfParams:
     k_acc: float = 1.0  # weight of the accelerometer direction, k_1 of (32c)
     k_mag: float = 1.0  # weight of the magnetometer direction, k_2 of (32c)
     mag_mode: str = "horizontal"  # "horizontal" (yaw only), "full" ([27]), "off"
-    # Reference field NED (any unit, direction only). Default: sensors.py's WMM value.
-    mag_field_ned: tuple[float, float, float] = (0.15605, -0.01041, 0.54099)
+    # Reference field NED (any unit, direction only). None: the World Magnetic Model at the
+    # vehicle, set by the StateEstimator (estimation/magfield.py); until it is known the
+    # reference is magnetic north, horizontal (1, 0, 0), and "full" runs as "horizontal" (an
+    # unknown inclination must not pull roll and pitch). A value here overrides the model.
+    mag_field_ned: tuple[float, float, float] | None = None
     bias_max_rad_s: float = 0.2  # |b̂_i| bound (11 deg/s: far above a MEMS gyro's residual)
     acc_gate_lo_g: float = 0.5
     acc_gate_hi_g: float = 2.0
@@ -120,13 +123,14 @@ class EcfParams:
             require(math.isfinite(v) and v >= 0, f"{name} must be >= 0, got {v}")
         require(self.mag_mode in ("horizontal", "full", "off"),
                 f"mag_mode must be 'horizontal', 'full' or 'off', got {self.mag_mode!r}")
-        require(len(self.mag_field_ned) == 3 and all(math.isfinite(c) for c in self.mag_field_ned),
-                "mag_field_ned needs three finite values")
-        f = np.array(self.mag_field_ned, dtype=float)
-        require(np.linalg.norm(f) > 0, "mag_field_ned must not be zero")
-        if self.mag_mode == "horizontal":
-            require(math.hypot(f[0], f[1]) > 1e-3 * np.linalg.norm(f),
-                    "mag_field_ned has no horizontal part (magnetic pole): use mag_mode 'off'")
+        if self.mag_field_ned is not None:
+            require(len(self.mag_field_ned) == 3 and all(math.isfinite(c) for c in self.mag_field_ned),
+                    "mag_field_ned needs three finite values")
+            f = np.array(self.mag_field_ned, dtype=float)
+            require(np.linalg.norm(f) > 0, "mag_field_ned must not be zero")
+            if self.mag_mode == "horizontal":
+                require(math.hypot(f[0], f[1]) > 1e-3 * np.linalg.norm(f),
+                        "mag_field_ned has no horizontal part (magnetic pole): use mag_mode 'off'")
         require(self.bias_max_rad_s > 0, "bias_max_rad_s must be > 0")
         require(0 < self.acc_gate_lo_g < 1 < self.acc_gate_hi_g,
                 "the accelerometer gate must bracket 1 g: 0 < acc_gate_lo_g < 1 < acc_gate_hi_g")
@@ -142,8 +146,17 @@ class EcfParams:
 
     @property
     def mag_field_unit_ned(self) -> np.ndarray:
+        """The configured reference direction; magnetic north (1, 0, 0) when none is set."""
+        if self.mag_field_ned is None:
+            return np.array([1.0, 0.0, 0.0])
         f = np.array(self.mag_field_ned, dtype=float)
         return f / np.linalg.norm(f)
+
+    @property
+    def kernel_mag_mode(self) -> MagMode:
+        """The mode the kernel runs before any reference field is set (see mag_field_ned)."""
+        m = self.mag_mode_enum
+        return MagMode.HORIZONTAL if (m is MagMode.FULL and self.mag_field_ned is None) else m
 
 
 # ---------------------------------------------------------------------------------------
@@ -394,7 +407,7 @@ def ecf_constants(p: EcfParams) -> np.ndarray:
     f0 = p.mag_field_unit_ned
     return np.array([p.k_p, p.k_i, p.k_acc, p.k_mag, p.bias_max_rad_s, p.g_m_s2, p.acc_gate_lo_g,
                      p.acc_gate_hi_g, p.dt_max_s, p.k_p_init, p.init_fast_s, p.mag_timeout_s,
-                     float(int(p.mag_mode_enum)), f0[0], f0[1], f0[2]], dtype=float)
+                     float(int(p.kernel_mag_mode)), f0[0], f0[1], f0[2]], dtype=float)
 
 
 @jit
@@ -594,6 +607,41 @@ class ExplicitComplementaryFilter:
         """Translational acceleration (NED) to remove from the accelerometer; zeros = none."""
         a = _finite3(a_ned_m_s2)
         self.st[ST_ACOMP:ST_ACOMP + 3] = a if a is not None else 0.0
+
+    @property
+    def reference_field_unit_ned(self) -> np.ndarray:
+        """The reference field direction f0 (NED) in use."""
+        return self._f0.copy()
+
+    def set_reference_field(self, f_ned) -> bool:
+        """Use the field ``f_ned`` (NED, any unit) as f0 from now on (the World Magnetic Model
+        at the vehicle, magfield.py). Returns False, changing nothing, for a field without a
+        usable direction or with no horizontal part where the mode needs one.
+
+        An initialised estimate was heading-referenced to the old f0: it is turned about the
+        NED vertical by the change of declination (the angle between the horizontal parts),
+        and so is the stored magnetometer direction, so that the new reference does not show
+        up as a yaw error for k_P and k_I to work off (k_I would wind b̂_z meanwhile).
+        """
+        f = _finite3(f_ned)
+        if f is None or not np.linalg.norm(f) > 0:
+            return False
+        mode = int(self.params.mag_mode_enum)
+        if mode != MagMode.OFF and math.hypot(f[0], f[1]) <= 1e-3 * np.linalg.norm(f):
+            return False
+        f = f / np.linalg.norm(f)
+        dpsi = math.atan2(f[1], f[0]) - math.atan2(self._f0[1], self._f0[0])
+        st = self.st
+        if self.initialised and dpsi != 0.0:
+            qz = np.array([math.cos(0.5 * dpsi), 0.0, 0.0, math.sin(0.5 * dpsi)])  # about NED e3
+            st[ST_Q:ST_Q + 4] = qmul(qz, st[ST_Q:ST_Q + 4])
+            c, s_ = math.cos(dpsi), math.sin(dpsi)
+            h = st[ST_H:ST_H + 3].copy()
+            st[ST_H], st[ST_H + 1] = c * h[0] - s_ * h[1], s_ * h[0] + c * h[1]
+        self._f0 = f
+        self.K[K_F0:K_F0 + 3] = f
+        self.K[K_MODE] = float(mode)
+        return True
 
     # Magnetometer -------------------------------------------------------------------
     def update_mag(self, s: MagSample) -> bool:

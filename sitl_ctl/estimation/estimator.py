@@ -39,6 +39,13 @@ accelerometer term (weight ``k_acc_while_aided``) for ``aid_hold_s`` after the f
 with no fresh GPS velocity the plain term of [27] is back. A receiver without velocity
 gives no aiding (filtered position differences lag the accelerometer).
 
+Reference magnetic field (ecf.py's f0): with ``EcfParams.mag_field_ned`` unset (the
+default), the World Magnetic Model at the vehicle (magfield.py): at ``home`` when one is
+given, else at the first 3D fix, and again whenever a fix is more than
+``mag_update_distance_m`` from where it was last computed; ``mag_year`` is the date (None:
+the companion computer's UTC clock). ``reference_field`` says which field is in use. A
+configured ``mag_field_ned`` overrides the model.
+
 Optional (off by default): ``accel_compensation`` subtracts the low-passed GPS acceleration
 from each accelerometer sample instead; it is not time-aligned and did worse in the loop.
 """
@@ -55,6 +62,7 @@ from sitl_ctl._jit import jit
 from sitl_ctl.estimation.ecf import (K_DTMAX, ST_B, ST_GYRO, ST_INIT, ST_Q, ST_T_IMU_OK, ST_T_MAG, EcfParams,
                                      ExplicitComplementaryFilter, as_vec3, ecf_step_imu)
 from sitl_ctl.estimation.gps import GpsFilter, GpsFilterParams, rc_alpha
+from sitl_ctl.estimation.magfield import DEFAULT_UPDATE_DISTANCE_M, FieldTracker, ReferenceField
 from sitl_ctl.frames import qrotate_body_to_ned
 from sitl_ctl.model.sensors import history_make_room
 from sitl_ctl.params import ParamError, require
@@ -86,8 +94,16 @@ class EstimatorParams:
     aid_timeout_s: float = 1.0  # longest fix-to-fix interval that is compared
     aid_hold_s: float = 0.3  # a fix's error is applied this long after it arrives (1.5 periods)
     k_acc_while_aided: float = 0.0
+    # World Magnetic Model (see the module docstring): decimal year (None: the UTC clock) and
+    # how far the vehicle moves before the field is computed again.
+    mag_year: float | None = None
+    mag_update_distance_m: float = DEFAULT_UPDATE_DISTANCE_M
 
     def __post_init__(self) -> None:
+        require(self.mag_year is None or (math.isfinite(self.mag_year) and 1900.0 <= self.mag_year <= 2100.0),
+                f"mag_year must be a decimal year, got {self.mag_year}")
+        require(math.isfinite(self.mag_update_distance_m) and self.mag_update_distance_m > 0,
+                "mag_update_distance_m must be > 0")
         require(self.propagate_max_s >= 0, "propagate_max_s must be >= 0")
         require(math.isfinite(self.aid_k) and self.aid_k >= 0, "aid_k must be >= 0")
         require(math.isfinite(self.aid_cutoff_hz) and self.aid_cutoff_hz > 0, "aid_cutoff_hz must be > 0")
@@ -168,6 +184,27 @@ class StateEstimator:
         self._ga_b = None
         self._ga_e = None
         self._rc_aid = 1.0 / (2.0 * math.pi * self.params.aid_cutoff_hz)
+        # the reference magnetic field: configured, or the WMM at home / the first fix
+        cfg = self.params.ecf.mag_field_ned
+        self._field_cfg = ReferenceField.from_ned(cfg) if cfg is not None else None
+        self._field_tracker = None
+        if cfg is None and self.kind is EstimatorKind.ECF:
+            self._field_tracker = FieldTracker(self.params.mag_year, self.params.mag_update_distance_m)
+            if self.gps.home is not None:
+                h = self.gps.home
+                self._set_field(self._field_tracker.on_fix(h.lat_deg, h.lon_deg, h.alt_m))
+
+    def _set_field(self, f: ReferenceField | None) -> None:
+        if f is not None:
+            self.ecf.set_reference_field(f.ned_gauss)
+
+    @property
+    def reference_field(self) -> ReferenceField | None:
+        """The reference field in use: configured (model 'config'), the WMM's, or None
+        (magnetic north, until the first fix)."""
+        if self._field_cfg is not None:
+            return self._field_cfg
+        return self._field_tracker.field if self._field_tracker is not None else None
 
     # Inputs ---------------------------------------------------------------------------
     def on_imu(self, s: ImuSample) -> bool:
@@ -244,6 +281,8 @@ class StateEstimator:
         ok = self.gps.on_gps(s)
         if ok:
             self._t["gps"] = float(s.t_s)
+            if self._field_tracker is not None:
+                self._set_field(self._field_tracker.on_fix(s.lat_deg, s.lon_deg, s.alt_m, s.fix_type))
             if self.params.gravity_aiding:
                 self._aid(float(s.t_s), s.v_ned_m_s)
         return ok
@@ -395,7 +434,7 @@ def bench_estimator(n: int = 5000, seed: int = 0) -> dict:
     args = (float(p.k_p), float(p.k_i), float(p.k_acc), float(p.k_mag), float(p.bias_max_rad_s),
             float(p.g_m_s2), float(p.acc_gate_lo_g), float(p.acc_gate_hi_g), float(p.dt_max_s))
     q, b, z3 = f.q.copy(), np.zeros(3), np.zeros(3)
-    f0 = p.mag_field_unit_ned
+    f0 = sp.mag_field_unit_ned
     h = f0.copy()
     t_k = []
     for s in imus:

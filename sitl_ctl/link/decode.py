@@ -44,6 +44,9 @@ _MAX_ACCEL_M_S2 = 50.0 * G_MAVLINK_M_S2
 _MAX_GYRO_RAD_S = 40.0  # int16 mrad/s tops out at 32.767 rad/s
 _MAX_SPEED_M_S = 200.0
 _UINT16_MAX = 65535
+# An unchanged magnetometer value this long after its first appearance is a new reading
+# (Decoder._mag_reading): ArduCopter's compass read period, 10 Hz.
+MAG_REPEAT_S = 0.1
 # A time_usec this large is UNIX epoch time (MAVLink allows either), not time since boot.
 _EPOCH_USEC_THRESHOLD = 1.0e15  # ~31 years of uptime
 
@@ -62,8 +65,16 @@ class Decoder:
     possibly empty. ``counts``/``bad``/``ignored`` count per message type.
     """
 
-    def __init__(self, ardupilot_raw_imu: bool = True, gps_raw_velocity: bool = False):
+    def __init__(self, ardupilot_raw_imu: bool = True, gps_raw_velocity: bool = False,
+                 mag_repeat_s: float = MAG_REPEAT_S, mag_delay_s: float = 0.0, gps_delay_s: float = 0.0):
         self.ardupilot_raw_imu = ardupilot_raw_imu
+        # Held magnetometer readings (see _mag_reading): one MagSample per reading.
+        self.mag_repeat_s = float(mag_repeat_s)
+        self.mag_delay_s = float(mag_delay_s)
+        self._mag_last: dict[str, tuple[tuple, float]] = {}
+        # GPS_RAW_INT's time_usec is when the autopilot got the fix (ArduPilot: the driver's
+        # last_fix_time_ms), the receiver's latency after the measurement: subtracted here.
+        self.gps_delay_s = float(gps_delay_s)
         # GPS_RAW_INT's ground speed and course as v = (vel cos cog, vel sin cog, 0): see _gps_raw_int
         self.gps_raw_velocity = gps_raw_velocity
         self.counts: Counter = Counter()
@@ -143,15 +154,34 @@ class Decoder:
         return AttitudeSample(self._t_ms(m), euler_to_q(e[0], e[1], e[2]), np.array(w))  # (2.28)
 
     # -- IMU -------------------------------------------------------------------------
-    @staticmethod
-    def _imu_pair(t, acc, gyro, mag):
+    def _mag_reading(self, key: str, t: float, mag) -> float | None:
+        """The time stamp of ``mag`` if it is a new reading, else None.
+
+        An IMU message carries the newest magnetometer reading, which the autopilot holds
+        between its own compass reads (ArduCopter reads at 10 Hz, the embedded vehicle at
+        its mag_rate_hz): repeated in every IMU message, the same reading would reach the
+        filter as if measured anew, and be taken to NED with an attitude that has turned
+        since. A reading is therefore emitted once, at the first message that carries it;
+        an unchanged value counts as a new reading only ``mag_repeat_s`` later (a still,
+        noise-free compass). ``mag_delay_s`` is subtracted from its stamp (the reading's
+        age when it first appears).
+        """
+        prev = self._mag_last.get(key)
+        if prev is not None and prev[0] == mag and t - prev[1] < self.mag_repeat_s and t >= prev[1]:
+            return None
+        self._mag_last[key] = (mag, t)
+        return t - self.mag_delay_s
+
+    def _imu_pair(self, key, t, acc, gyro, mag):
         if t is None or not _finite(*acc, *gyro, *mag):
             return None
         if max(abs(c) for c in acc) > _MAX_ACCEL_M_S2 or max(abs(c) for c in gyro) > _MAX_GYRO_RAD_S:
             return None
         out = [ImuSample(t, np.array(gyro), np.array(acc))]
         if any(c != 0.0 for c in mag):  # all-zero field = no compass
-            out.append(MagSample(t, np.array(mag)))
+            t_mag = self._mag_reading(key, t, mag)
+            if t_mag is not None:
+                out.append(MagSample(t_mag, np.array(mag)))
         return out
 
     def _scaled_imu(self, m, _t):
@@ -159,7 +189,7 @@ class Decoder:
         acc = (m.xacc * k, m.yacc * k, m.zacc * k)
         gyro = (m.xgyro * 1.0e-3, m.ygyro * 1.0e-3, m.zgyro * 1.0e-3)
         mag = (m.xmag * 1.0e-3, m.ymag * 1.0e-3, m.zmag * 1.0e-3)  # mgauss -> gauss
-        return self._imu_pair(self._t_ms(m), acc, gyro, mag)
+        return self._imu_pair(m.get_type(), self._t_ms(m), acc, gyro, mag)
 
     def _raw_imu(self, m, _t):
         if not self.ardupilot_raw_imu:
@@ -168,7 +198,7 @@ class Decoder:
         acc = (m.xacc * k, m.yacc * k, m.zacc * k)
         gyro = (m.xgyro * 1.0e-3, m.ygyro * 1.0e-3, m.zgyro * 1.0e-3)
         mag = (m.xmag * 1.0e-3, m.ymag * 1.0e-3, m.zmag * 1.0e-3)
-        return self._imu_pair(self._t_us(m), acc, gyro, mag)
+        return self._imu_pair(m.get_type(), self._t_us(m), acc, gyro, mag)
 
     def _highres_imu(self, m, _t):
         acc = (float(m.xacc), float(m.yacc), float(m.zacc))
@@ -176,7 +206,7 @@ class Decoder:
         mag = (float(m.xmag), float(m.ymag), float(m.zmag))
         if not _finite(*mag):
             mag = (0.0, 0.0, 0.0)  # PX4 sends NaN for a missing magnetometer: keep the IMU
-        return self._imu_pair(self._t_us(m), acc, gyro, mag)
+        return self._imu_pair(m.get_type(), self._t_us(m), acc, gyro, mag)
 
     # -- position --------------------------------------------------------------------
     @staticmethod
@@ -203,6 +233,7 @@ class Decoder:
         t = self._t_us(m)
         if t is None:
             return None
+        t -= self.gps_delay_s
         # GPS_RAW_INT carries ground speed and course but no vertical speed: not a NED vector,
         # unless ``gps_raw_velocity``: then v_N, v_E from vel/cog and v_D = 0 -- a choice for
         # the semi-automatic mode, where the pilot holds the altitude. The ECF's GPS aiding

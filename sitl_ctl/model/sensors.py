@@ -20,10 +20,12 @@ Defaults (every number with its source):
   Pixhawk the thesis flew, Table 3.3): gyro 0.005 deg/s/sqrt(Hz), accel 400 ug/sqrt(Hz).
 - Biases: assumed residuals after a ground calibration (a few tenths of a deg/s; a few
   hundredths of g), not from the thesis.
-- Magnetic field: WMM evaluated with ``ahrs.utils.WMM`` at 48.42 N, 89.26 W (Lakehead
-  University, Thunder Bay, where the thesis flew), 0.2 km, 2018-06-01: X = 15605 nT north,
-  Y = -1041 nT east, Z = 54099 nT down (F = 56.3 uT, inclination 73.9 deg, declination
-  -3.8 deg). tests/test_sensors.py re-evaluates it.
+- Magnetic field: the World Magnetic Model (estimation/magfield.py, the model the estimator
+  uses) at the simulated home on ``mag_year``; the defaults, Thunder Bay (Lakehead
+  University, where the thesis flew) in June 2018, give about X = 15650 nT north,
+  Y = -1020 nT east, Z = 54110 nT down (inclination 73.8 deg, declination -3.7 deg).
+  ``mag_field_ned_gauss`` set to a value overrides the model. tests/test_sensors.py
+  checks the default against an independent WMM implementation (ahrs).
 - GPS: 5 Hz (a u-blox M8's usual ArduPilot rate), 0.3 m horizontal / 0.5 m vertical white
   position noise (assumed short-term noise), velocity noise 0.05 m/s horizontal (the u-blox
   NEO-M8 datasheet's velocity accuracy) and 0.08 m/s vertical (assumed), latency 0.12 s
@@ -77,7 +79,8 @@ class SensorParams:
     accel_bias_random_walk_m_s2_sqrt_s: float = 1e-4  # assumed
     # Magnetometer ---------------------------------------------------------------------
     mag_rate_hz: float = 100.0
-    mag_field_ned_gauss: tuple[float, float, float] = (0.15605, -0.01041, 0.54099)  # WMM, Thunder Bay 2018
+    mag_field_ned_gauss: tuple[float, float, float] | None = None  # None: the WMM at home on mag_year
+    mag_year: float = 2018.42  # decimal year of the world's field: 2018-06-01, the thesis's flights
     mag_noise_std_gauss: float = 0.003  # per sample (HMC5883L/LSM303D class: ~2-3 mG)
     mag_bias_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)  # residual hard iron
     # GPS ------------------------------------------------------------------------------
@@ -103,13 +106,17 @@ class SensorParams:
             v = getattr(self, name)
             require(math.isfinite(v) and v >= 0, f"{name} must be >= 0, got {v}")
         require(self.gps_latency_s <= 2.0, f"gps_latency_s {self.gps_latency_s} s is implausible (> 2 s)")
-        for name in ("gyro_bias_rad_s", "accel_bias_m_s2", "mag_field_ned_gauss", "mag_bias_gauss",
+        for name in ("gyro_bias_rad_s", "accel_bias_m_s2", "mag_bias_gauss",
                      "gps_pos_noise_std_m", "gps_vel_noise_std_m_s"):
             _vec3(name, getattr(self, name))
         require(all(s >= 0 for s in self.gps_pos_noise_std_m + self.gps_vel_noise_std_m_s),
                 "GPS noise standard deviations must be >= 0")
-        require(math.sqrt(sum(c * c for c in self.mag_field_ned_gauss)) > 1e-6,
-                "mag_field_ned_gauss must not be zero")
+        if self.mag_field_ned_gauss is not None:
+            _vec3("mag_field_ned_gauss", self.mag_field_ned_gauss)
+            require(math.sqrt(sum(c * c for c in self.mag_field_ned_gauss)) > 1e-6,
+                    "mag_field_ned_gauss must not be zero")
+        require(math.isfinite(self.mag_year) and 1900.0 <= self.mag_year <= 2100.0,
+                f"mag_year must be a decimal year, got {self.mag_year}")
         require(self.gps_satellites >= 0, "gps_satellites must be >= 0")
         try:
             geo.as_home(self.home)
@@ -131,8 +138,17 @@ class SensorParams:
         return self.accel_noise_density_m_s2_sqrt_hz * math.sqrt(self.imu_rate_hz)
 
     @property
+    def field_ned_gauss(self) -> tuple[float, float, float]:
+        """The world's magnetic field (NED, gauss): the configured one, else the WMM at home."""
+        if self.mag_field_ned_gauss is not None:
+            return tuple(float(c) for c in self.mag_field_ned_gauss)
+        from sitl_ctl.estimation.magfield import wmm_field
+
+        return wmm_field(self.home_lat_deg, self.home_lon_deg, self.home_alt_m, self.mag_year).ned_gauss
+
+    @property
     def mag_field_unit_ned(self) -> np.ndarray:
-        m = np.array(self.mag_field_ned_gauss, dtype=float)
+        m = np.array(self.field_ned_gauss, dtype=float)
         return m / np.linalg.norm(m)
 
     @property
@@ -350,7 +366,7 @@ class SensorModel:
         C[SC_NOISE6:SC_NOISE6 + 6] = [p.gyro_noise_std_rad_s] * 3 + [p.accel_noise_std_m_s2] * 3
         C[SC_RW6:SC_RW6 + 6] = [p.gyro_bias_random_walk_rad_s_sqrt_s] * 3 + [p.accel_bias_random_walk_m_s2_sqrt_s] * 3
         C[SC_MAG_STD] = p.mag_noise_std_gauss
-        C[SC_FIELD:SC_FIELD + 3] = p.mag_field_ned_gauss
+        C[SC_FIELD:SC_FIELD + 3] = p.field_ned_gauss
         C[SC_BIAS_M:SC_BIAS_M + 3] = p.mag_bias_gauss
         C[SC_G] = self.g_m_s2
         C[SC_HIST_S] = hist_s

@@ -606,8 +606,11 @@ class _Estimation:
 def _make_state_estimator(config: SimConfig, sensor_params):
     """StateEstimator (sitl_ctl.estimation.estimator) for ``config.estimator``, told the
     simulated world's magnetic field, gravity and home (what a user would configure)."""
-    params = EstimatorParams(ecf=EcfParams(mag_field_ned=tuple(sensor_params.mag_field_ned_gauss),
-                                           g_m_s2=config.vehicle.g_m_s2))
+    # the world's field: configured, or the WMM at home on the world's date (the estimator
+    # evaluates the same model at the same home)
+    field = sensor_params.mag_field_ned_gauss
+    params = EstimatorParams(ecf=EcfParams(mag_field_ned=tuple(field) if field is not None else None,
+                                           g_m_s2=config.vehicle.g_m_s2), mag_year=sensor_params.mag_year)
     return StateEstimator(config.estimator, params, home=sensor_params.home)
 
 
