@@ -17,6 +17,11 @@ compares it with the receive time to know each measurement's age and the link la
 | RC_CHANNELS          | RcSample                 | us; UINT16_MAX (unused) -> 0                    |
 | HEARTBEAT            | VehicleInfo              | (connection.py)                                 |
 
+Magnetometer readings held by the autopilot and repeated in every IMU message become one
+MagSample each, at their first appearance (``Decoder._mag_reading``). ``gps_delay_s`` and
+``mag_delay_s`` move the GPS and magnetometer stamps back to the measurement
+(``ARDUPILOT_TIMING`` holds ArduCopter's values).
+
 Body axes are FRD in all IMU messages, as the project's body frame. The accelerometer is
 specific force (reads about -g on z when level and still), as ImuSample expects.
 
@@ -35,7 +40,7 @@ from sitl_ctl.frames import euler_to_q
 from sitl_ctl.link.connection import VehicleInfo, is_vehicle_heartbeat, vehicle_info_from_heartbeat
 from sitl_ctl.records import AttitudeSample, GpsSample, ImuSample, LocalPositionSample, MagSample, RcSample
 
-__all__ = ["Decoder", "G_MAVLINK_M_S2"]
+__all__ = ["Decoder", "G_MAVLINK_M_S2", "ARDUPILOT_TIMING", "MAG_REPEAT_S"]
 
 # pymavlink/ArduPilot GRAVITY_MSS: the g in "milli-g".
 G_MAVLINK_M_S2 = 9.80665
@@ -45,8 +50,17 @@ _MAX_GYRO_RAD_S = 40.0  # int16 mrad/s tops out at 32.767 rad/s
 _MAX_SPEED_M_S = 200.0
 _UINT16_MAX = 65535
 # An unchanged magnetometer value this long after its first appearance is a new reading
-# (Decoder._mag_reading): ArduCopter's compass read period, 10 Hz.
-MAG_REPEAT_S = 0.1
+# (Decoder._mag_reading): just under ArduCopter's compass read period (10 Hz), so that a
+# still compass's next, identical reading is not missed.
+MAG_REPEAT_S = 0.095
+# What ArduCopter's stamps mean, as Decoder(**ARDUPILOT_TIMING) takes them (the defaults are 0:
+# a stamp is the measurement's time, as the embedded vehicle sends it). Both are measured on
+# the recorded SITL flight by tests/test_sitl_estimation.py:
+# - gps_delay_s: GPS_RAW_INT's velocity lags the EKF's time-aligned GLOBAL_POSITION_INT
+#   velocity by 0.1 s (the receiver's latency; ArduPilot's SITL GPS lag is 100 ms);
+# - mag_delay_s: a compass reading is the mean of the samples accumulated over the 0.1 s
+#   since the previous read, i.e. centred half a read period before it appears.
+ARDUPILOT_TIMING = {"gps_delay_s": 0.1, "mag_delay_s": 0.05}
 # A time_usec this large is UNIX epoch time (MAVLink allows either), not time since boot.
 _EPOCH_USEC_THRESHOLD = 1.0e15  # ~31 years of uptime
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from sitl_ctl import geo
 from sitl_ctl.frames import euler_to_q, q_to_euler
-from sitl_ctl.link.decode import Decoder
+from sitl_ctl.link.decode import ARDUPILOT_TIMING, Decoder
 from sitl_ctl.records import GpsSample, ImuSample, MagSample
 from sitl_ctl.replay.tlog import TlogReader
 
@@ -58,7 +58,8 @@ def estimator_accuracy(path: str | Path, params=None, *, imu: str = "RAW_IMU", s
                        year: float | None = None, series: bool = False, decoder=None) -> dict:
     """Replay ``path`` through ``StateEstimator('ecf', params)``; errors against SIMSTATE.
 
-    ``imu``: which IMU message feeds the filter (RAW_IMU: ArduPilot's first IMU and compass;
+    ``decoder``: the link decoder (default: the pipeline's, with ArduCopter's stamp meanings,
+    link/decode.py's ARDUPILOT_TIMING). ``imu``: which IMU message feeds the filter (RAW_IMU: ArduPilot's first IMU and compass;
     SCALED_IMU2: the second). ``year``: the date for the World Magnetic Model; None takes
     it from the log's own time stamps (Unix microseconds, MAVProxy's tlog format), so a log
     replayed years later uses the field of the day it was flown. ``series``: also return the
@@ -77,7 +78,7 @@ def estimator_accuracy(path: str | Path, params=None, *, imu: str = "RAW_IMU", s
     if p.mag_year is None:
         p = replace(p, mag_year=year if year is not None else decimal_year(msgs[0][0]))
     est = StateEstimator("ecf", p)
-    dec = decoder if decoder is not None else Decoder(gps_raw_velocity=True)
+    dec = decoder if decoder is not None else Decoder(gps_raw_velocity=True, **ARDUPILOT_TIMING)
     t_vehicle = -math.inf
     t_init = None
     ekf_rpy = None
