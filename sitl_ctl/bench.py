@@ -13,6 +13,8 @@ One run measures, in order:
 * ``replay``       ``sitl-ctl replay``'s throughput on a synthetic 10-minute tlog (written to
   a temp dir) in messages/s and × real time, beside pymavlink's own raw parse rate of the
   same file, and their ratio;
+* ``attitude``     accuracy, not speed: the ECF's roll/pitch/yaw RMS against SIMSTATE on the
+  recorded ArduCopter SITL flight of a source checkout (``replay.accuracy``), EKF3 beside;
 * ``loop``         the runtime loop's achieved rate and jitter at 200 and 400 Hz against
   the embedded vehicle (``sitl_ctl.runtime.bench_loop``), 60 s each (``--quick``: 3 s).
 
@@ -46,7 +48,19 @@ GOALS = {
     "loop_rate": (">=", 399.0, "Hz at 400 Hz"),
     "loop_jitter": ("<", 0.5, "ms p99 jitter"),
     "loop_overruns": ("==", 0, "overruns"),
+    "attitude_tilt": ("<=", 0.5, "° RMS, worse of roll/pitch"),
+    "attitude_yaw": ("<=", 3.0, "° RMS"),
 }
+SITL_LOG = Path(__file__).resolve().parents[1] / "tests" / "data" / "arducopter_sitl_flight.tlog"
+
+
+def bench_attitude() -> dict[str, Any]:
+    from sitl_ctl.replay.accuracy import estimator_accuracy
+
+    if not SITL_LOG.exists():
+        raise FileNotFoundError(f"{SITL_LOG} (test data of a source checkout)")
+    r = estimator_accuracy(SITL_LOG)
+    return {"ours": r["ours"], "ekf3": r["ekf3"], "duration_s": r["duration_s"]}
 
 
 def _stats_us(samples_ns: np.ndarray) -> dict[str, float]:
@@ -325,6 +339,7 @@ def run_bench(quick: bool = False, loop_seconds: float | None = None, echo: Call
             ("tick", lambda: bench_tick(n_ctl)),
             ("sim", lambda: bench_sim(sim_s, 0.1 if quick else 1.0)),
             ("replay", lambda: bench_replay(replay_min, Path(tmp))),
+            ("attitude", bench_attitude),
             ("loop", lambda: bench_loops(loop_s)),
         ]
         for name, fn in steps:
@@ -357,13 +372,16 @@ def check_goals(r: dict) -> dict[str, dict]:
         "loop_rate": _get(r, "loop", "400", "rate_hz_achieved"),
         "loop_jitter": _get(r, "loop", "400", "jitter_p99_ms"),
         "loop_overruns": _get(r, "loop", "400", "overruns"),
+        "attitude_tilt": max(_get(r, "attitude", "ours", "roll_rms_deg") or math.nan,
+                             _get(r, "attitude", "ours", "pitch_rms_deg") or math.nan),
+        "attitude_yaw": _get(r, "attitude", "ours", "yaw_rms_deg"),
     }
     out = {}
     for key, (op, target, label) in GOALS.items():
         v = measured[key]
         met = None
         if isinstance(v, (int, float)) and math.isfinite(v):
-            met = {"<": v < target, ">=": v >= target, "==": v == target}[op]
+            met = {"<": v < target, "<=": v <= target, ">=": v >= target, "==": v == target}[op]
         out[key] = {"value": v, "goal": f"{op} {target:g} {label}", "met": met}
     return out
 
@@ -449,6 +467,16 @@ def format_table(r: dict) -> str:
         row("  our tlog reader alone, same file", f"{_fmt(rp.get('reader_only_msgs_per_s'), 0)} msg/s")
         row("  share of replay time in the pipeline", f"{100 * (rp.get('pipeline_share_of_wall') or 0):.0f} %")
         row("replay / pymavlink", f"{_fmt(rp.get('ratio_to_pymavlink'), 2)}", "replay_ratio")
+    at = r.get("attitude", {})
+    if na(at) or not at:
+        row("ECF attitude vs SIMSTATE, ArduCopter SITL log", "—", "attitude_tilt", "  " + (na(at) or "not run"))
+    else:
+        o, e = at["ours"], at["ekf3"]
+        row("ECF vs SIMSTATE, SITL log: roll / pitch RMS", f"{o['roll_rms_deg']:.2f} / {o['pitch_rms_deg']:.2f} °",
+            "attitude_tilt")
+        row("ECF vs SIMSTATE, SITL log: yaw RMS", f"{o['yaw_rms_deg']:.2f} °", "attitude_yaw")
+        row("  EKF3 on the same log: roll / pitch / yaw", f"{e['roll_rms_deg']:.2f} / {e['pitch_rms_deg']:.2f} / "
+            f"{e['yaw_rms_deg']:.2f} °")
     lp = r.get("loop", {})
     for rate in ("200", "400"):
         v = lp.get(rate, {}) if not na(lp) else lp
