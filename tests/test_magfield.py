@@ -159,3 +159,19 @@ def test_full_mode_runs_horizontal_until_the_field_is_known():
     assert not f.set_reference_field((0.0, 0.0, 0.5))  # no horizontal part: refused, unchanged
     assert not f.set_reference_field((math.nan, 0.0, 0.5))
     np.testing.assert_allclose(f.reference_field_unit_ned, np.array([0.23, 0.05, -0.53]) / np.linalg.norm([0.23, 0.05, -0.53]))
+
+
+def test_a_missing_wmm_package_fails_at_start_up_with_the_fix_named(monkeypatch):
+    import sys
+
+    from sitl_ctl.estimation import magfield
+
+    magfield._geomag.cache_clear()
+    monkeypatch.setitem(sys.modules, "pygeomag", None)
+    try:
+        with pytest.raises(ImportError, match="pygeomag.*mag_field_ned"):
+            StateEstimator("ecf")
+        # a configured field needs no model
+        assert not StateEstimator("ecf", EstimatorParams(ecf=EcfParams(mag_field_ned=(0.2, 0.0, 0.4)))).ready
+    finally:
+        magfield._geomag.cache_clear()

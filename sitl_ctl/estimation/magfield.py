@@ -34,10 +34,10 @@ __all__ = ["ReferenceField", "wmm_field", "decimal_year", "FieldTracker", "DEFAU
            "NT_PER_GAUSS"]
 
 NT_PER_GAUSS = 1.0e5
-# Far from the magnetic poles the WMM's declination changes by a few hundredths of a degree
-# per kilometre (tests/test_magfield.py measures the gradient), so 10 km moves the heading
-# reference by well under the filter's yaw error; near the poles D changes faster, and there
-# the horizontal field (what sets the heading) is weak anyway.
+# Over 10 km the WMM's declination moves by less than 0.15 deg at the project's homes
+# (Canberra, Thunder Bay; tests/test_magfield.py), well under the filter's yaw error; towards
+# the magnetic poles it changes faster (about 0.4 deg per 10 km at 70 N, 100 W), where the
+# horizontal field that sets the heading is weak anyway.
 DEFAULT_UPDATE_DISTANCE_M = 10_000.0
 # pygeomag's models and the years each is valid for (its coefficient files).
 _MODELS = ((2015.0, 2020.0), (2020.0, 2025.0), (2025.0, 2030.0))
@@ -127,6 +127,7 @@ class FieldTracker:
         self._clock = clock
         self.field: ReferenceField | None = None
         self.updates = 0
+        _geomag(_MODELS[-1][0])  # a missing package is an error now, at start-up, not at the first fix
 
     def _year(self) -> float:
         if self.year is None:
