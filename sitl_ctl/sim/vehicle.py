@@ -114,6 +114,7 @@ from sitl_ctl.link.connection import Link, LinkError, mavlink, open_link, parse_
 from sitl_ctl.model.dynamics import Plant, hover_state
 from sitl_ctl.model.mixer import Mixer
 from sitl_ctl.model.params import VehicleParams, load_vehicle
+from sitl_ctl.estimation.magfield import decimal_year
 from sitl_ctl.model.sensors import SensorModel, SensorParams
 from sitl_ctl.sim.pilot import PilotParams, SimulatedPilot, parse_stick_profile
 
@@ -289,8 +290,10 @@ class VehicleSim:
         self.compid = mavlink.MAV_COMP_ID_AUTOPILOT1
         rng = np.random.default_rng(cfg.seed)
         self._rng_pilot, self._rng_sensors = rng.spawn(2)
-        sp = SensorParams() if cfg.home is None else SensorParams(
-            home_lat_deg=cfg.home[0], home_lon_deg=cfg.home[1], home_alt_m=cfg.home[2])
+        # the field of today (the WMM at home), as the companion's estimator looks it up
+        home = {} if cfg.home is None else dict(home_lat_deg=cfg.home[0], home_lon_deg=cfg.home[1],
+                                                 home_alt_m=cfg.home[2])
+        sp = SensorParams(mag_year=decimal_year(time.time()), **home)
         if not cfg.sensor_noise:
             sp = sp.noiseless()
         self.sensor_params = sp
