@@ -11,7 +11,7 @@ GUIDED position targets with heading changes, lands, and writes a tlog (the MAVP
     estimate), SIMSTATE (the simulator's truth), HEARTBEAT.
 
     nice -n 10 .venv/bin/python tools/record_sitl_estimation.py \\
-        --sitl /tmp/sitl/arducopter-sitl --instance 7 --out tests/data/arducopter_sitl_flight.tlog
+        --sitl DIR/arducopter-sitl --instance 7 --out tests/data/arducopter_sitl_flight.tlog
 
 The SITL is stopped (by its own PID) however the script ends.
 """
