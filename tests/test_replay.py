@@ -416,7 +416,7 @@ def test_log_without_what_the_pipeline_needs_says_so(tmp_path):
     mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     with TlogWriter(tmp_path / "hb.tlog") as w:
         for k in range(20):
-            w.write(T0_US + k * 100_000, mav2.MAVLink_heartbeat_message(2, 3, 81, 0, 4, 3), mav)
+            w.write_msg(T0_US + k * 100_000, mav2.MAVLink_heartbeat_message(2, 3, 81, 0, 4, 3), mav)
     r = CliRunner().invoke(main, ["replay", str(tmp_path / "hb.tlog")])
     assert r.exit_code == 0, r.output
     assert "never had what it needs" in r.output and "ATTITUDE_QUATERNION" in r.output and "HEARTBEAT" in r.output
@@ -470,15 +470,15 @@ def test_garbled_but_crc_valid_values_never_crash_the_replay(tmp_path):
     with TlogWriter(path) as w:
         for k, (t, m) in enumerate(frames):
             t_us = int(round(t * 1e6))
-            w.write(t_us, m, mav)
+            w.write_msg(t_us, m, mav)
             if k % 7 == 0:
                 f = [float(rng.choice(bad_floats)) for _ in range(7)]
-                w.write(t_us, mav2.MAVLink_attitude_quaternion_message(k, *f[:4], *f[4:7], [0, 0, 0, 0]), mav)
-                w.write(t_us, mav2.MAVLink_local_position_ned_message(k, *f[:6]), mav)
-                w.write(t_us, mav2.MAVLink_scaled_imu_message(k, *(int(x) for x in rng.integers(-32768, 32767, 9))), mav)
-                w.write(t_us, mav2.MAVLink_rc_channels_message(k, 18, *(int(x) for x in rng.integers(0, 65536, 18)), 255),
+                w.write_msg(t_us, mav2.MAVLink_attitude_quaternion_message(k, *f[:4], *f[4:7], [0, 0, 0, 0]), mav)
+                w.write_msg(t_us, mav2.MAVLink_local_position_ned_message(k, *f[:6]), mav)
+                w.write_msg(t_us, mav2.MAVLink_scaled_imu_message(k, *(int(x) for x in rng.integers(-32768, 32767, 9))), mav)
+                w.write_msg(t_us, mav2.MAVLink_rc_channels_message(k, 18, *(int(x) for x in rng.integers(0, 65536, 18)), 255),
                         mav)
-                w.write(t_us, mav2.MAVLink_gps_raw_int_message(k, 3, *(int(x) for x in rng.integers(-2**31, 2**31 - 1, 3)),
+                w.write_msg(t_us, mav2.MAVLink_gps_raw_int_message(k, 3, *(int(x) for x in rng.integers(-2**31, 2**31 - 1, 3)),
                                                                100, 100, 0, 0, 12), mav)
     for output in ("angles", "rates", "motors"):
         out = replay_file(path, overrides={"controller": "cascade", "output": output}, rate_hz=50.0)

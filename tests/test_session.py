@@ -10,6 +10,7 @@ embedded vehicle is in test_fly.py.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import os
 import signal
@@ -226,11 +227,15 @@ def stub():
     v.close()
 
 
+_LOG_DIRS = itertools.count()
+
+
 def _session(stub, tmp_path, **kw) -> Session:
+    """A session with a log folder of its own (a folder holding a flight is refused)."""
     cfg_kw = kw.pop("cfg", {})
     cfg = PipelineConfig(controller="cascade", rate_hz=100.0, time_base=kw.pop("time_base", "lockstep"), **cfg_kw)
-    opts = SessionOptions(url=f"udpout:127.0.0.1:{stub.port}", pipeline=cfg, log_dir=tmp_path / "log",
-                          engage_now=kw.pop("engage_now", True), stream_check_s=0.3, **kw)
+    opts = SessionOptions(url=f"udpout:127.0.0.1:{stub.port}", pipeline=cfg,
+                          log_dir=tmp_path / f"log{next(_LOG_DIRS)}", engage_now=kw.pop("engage_now", True), stream_check_s=0.3, **kw)
     s = Session(opts)
     orig = _PIPELINE_INIT
 

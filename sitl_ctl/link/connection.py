@@ -34,7 +34,6 @@ boundary, losing at most the last 0.2 s.
 from __future__ import annotations
 
 import asyncio
-import atexit
 import errno
 import math
 import os
@@ -42,12 +41,13 @@ import select
 import socket
 import struct
 import time
-import weakref
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
+
+from sitl_ctl.replay.tlog import TlogWriter
 
 os.environ["MAVLINK20"] = "1"  # before mavutil is imported anywhere: MAVLink 2 framing
 from pymavlink import mavutil  # noqa: E402
@@ -178,75 +178,6 @@ class CommandAck:
             return "NO_ACK"
         entry = mavlink.enums["MAV_RESULT"].get(self.result)
         return entry.name.removeprefix("MAV_RESULT_") if entry is not None else str(self.result)
-
-
-# ---------------------------------------------------------------------------------------
-# tlog
-# ---------------------------------------------------------------------------------------
-
-_LIVE_TLOGS: "weakref.WeakSet[TlogWriter]" = weakref.WeakSet()
-
-
-def _flush_live_tlogs() -> None:
-    for w in list(_LIVE_TLOGS):
-        try:
-            w.close()
-        except Exception:
-            pass
-
-
-atexit.register(_flush_live_tlogs)
-
-
-class TlogWriter:
-    """MAVProxy's .tlog: per message ``>Q`` epoch microseconds + the raw packet bytes."""
-
-    def __init__(self, path: str | Path, flush_interval_s: float = 0.2, flush_bytes: int = 32768):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._buf = bytearray()
-        self._flush_interval_s = flush_interval_s
-        self._flush_bytes = flush_bytes
-        self._last_flush = time.monotonic()
-        self.records = 0
-        _LIVE_TLOGS.add(self)
-
-    def write(self, msgbuf: bytes | bytearray, t_wall_s: float | None = None) -> None:
-        if self._fd is None:
-            return
-        if t_wall_s is None:
-            t_wall_s = time.time()
-        self._buf += struct.pack(">Q", int(t_wall_s * 1.0e6)) + bytes(msgbuf)
-        self.records += 1
-        if len(self._buf) >= self._flush_bytes or time.monotonic() - self._last_flush >= self._flush_interval_s:
-            self.flush()
-
-    def flush(self) -> None:
-        if self._fd is None or not self._buf:
-            self._last_flush = time.monotonic()
-            return
-        data = bytes(self._buf)
-        self._buf.clear()
-        while data:
-            n = os.write(self._fd, data)
-            data = data[n:]
-        self._last_flush = time.monotonic()
-
-    def close(self) -> None:
-        if self._fd is None:
-            return
-        try:
-            self.flush()
-            os.fsync(self._fd)
-        finally:
-            os.close(self._fd)
-            self._fd = None
-            _LIVE_TLOGS.discard(self)
-
-    @property
-    def closed(self) -> bool:
-        return self._fd is None
 
 
 # ---------------------------------------------------------------------------------------

@@ -611,7 +611,7 @@ def synthetic_tlog(path: str | Path, seconds: float, *, imu_hz: float = 200.0, a
                     if not gcs:
                         msg = m.MAVLink_attitude_quaternion_message(ms, *(float(x) for x in q), 0.0, 0.0, w,
                                                                     [0, 0, 0, 0])
-                        out.write(t_us, msg, mav)
+                        out.write_msg(t_us, msg, mav)
                         count += 1
                     msg = m.MAVLink_attitude_message(ms, roll, pitch, yaw % (2 * math.pi) - math.pi, 0.0, 0.0, w)
                 elif name == "gpi":
@@ -629,10 +629,10 @@ def synthetic_tlog(path: str | Path, seconds: float, *, imu_hz: float = 200.0, a
                     msg = m.MAVLink_gps_raw_int_message(int(t * 1e6), 3, int(-35.3632621e7), int(149.1652374e7),
                                                         584000, 100, 100, 0, 0, 12)
                 else:
-                    out.write(t_us, m.MAVLink_heartbeat_message(2, 3, 209, 0, 4, 3), mav)
+                    out.write_msg(t_us, m.MAVLink_heartbeat_message(2, 3, 209, 0, 4, 3), mav)
                     count += 1
                     msg = m.MAVLink_sys_status_message(0, 0, 0, 500, 12000, 1000, 80, 0, 0, 0, 0, 0, 0)
-                out.write(t_us, msg, mav)
+                out.write_msg(t_us, msg, mav)
                 count += 1
     return {"path": str(path), "seconds": seconds, "messages": count, "bytes": Path(path).stat().st_size,
             "streams_hz": ({"ATTITUDE": att_hz, "GLOBAL_POSITION_INT": att_hz} if gcs else

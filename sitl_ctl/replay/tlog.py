@@ -38,8 +38,12 @@ a forward jump as ``gap_s``.
 """
 from __future__ import annotations
 
+import atexit
 import operator
+import os
 import struct
+import time
+import weakref
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -650,21 +654,81 @@ def read_tlog(path: str | Path, **kw) -> tuple[list[tuple[float, object]], TlogS
 # ---------------------------------------------------------------------------------------
 
 
+_LIVE_TLOGS: "weakref.WeakSet[TlogWriter]" = weakref.WeakSet()
+
+
+def _flush_live_tlogs() -> None:
+    for w in list(_LIVE_TLOGS):
+        try:
+            w.close()
+        except Exception:
+            pass
+
+
+atexit.register(_flush_live_tlogs)
+
+
 class TlogWriter:
-    """Append ``(t_us, frame)`` records exactly as MAVProxy does: stamp + raw frame bytes."""
+    """MAVProxy's .tlog: per record ``>Q`` epoch microseconds + the raw frame bytes.
 
-    def __init__(self, path: str | Path) -> None:
-        self._f = open(path, "wb")
+    One writer for a live link (``write`` with the wall time, buffered: flushed every
+    ``flush_interval_s`` or ``flush_bytes``, and at exit) and for made-up logs
+    (``write_frame`` / ``write_msg`` with exact microsecond stamps). Flushed records survive
+    a SIGKILL; ``close`` also fsyncs."""
 
-    def write_frame(self, t_us: int, frame: bytes) -> None:
-        self._f.write(_TS.pack(int(t_us)) + bytes(frame))
+    def __init__(self, path: str | Path, flush_interval_s: float = 0.2, flush_bytes: int = 32768):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._buf = bytearray()
+        self._flush_interval_s = flush_interval_s
+        self._flush_bytes = flush_bytes
+        self._last_flush = time.monotonic()
+        self.records = 0
+        _LIVE_TLOGS.add(self)
 
-    def write(self, t_us: int, msg, mav) -> None:
+    def write_frame(self, t_us: int, frame: bytes | bytearray) -> None:
+        """One record stamped ``t_us`` (epoch microseconds) exactly."""
+        if self._fd is None:
+            return
+        self._buf += _TS.pack(int(t_us)) + bytes(frame)
+        self.records += 1
+        if len(self._buf) >= self._flush_bytes or time.monotonic() - self._last_flush >= self._flush_interval_s:
+            self.flush()
+
+    def write(self, msgbuf: bytes | bytearray, t_wall_s: float | None = None) -> None:
+        """One record stamped with the wall time ``t_wall_s`` (now if None)."""
+        self.write_frame(int((time.time() if t_wall_s is None else t_wall_s) * 1.0e6), msgbuf)
+
+    def write_msg(self, t_us: int, msg, mav) -> None:
         """Pack ``msg`` with the ``MAVLink`` instance ``mav`` (its sysid/compid/seq)."""
         self.write_frame(t_us, msg.pack(mav))
 
+    def flush(self) -> None:
+        if self._fd is None or not self._buf:
+            self._last_flush = time.monotonic()
+            return
+        data = bytes(self._buf)
+        self._buf.clear()
+        while data:
+            n = os.write(self._fd, data)
+            data = data[n:]
+        self._last_flush = time.monotonic()
+
     def close(self) -> None:
-        self._f.close()
+        if self._fd is None:
+            return
+        try:
+            self.flush()
+            os.fsync(self._fd)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+            _LIVE_TLOGS.discard(self)
+
+    @property
+    def closed(self) -> bool:
+        return self._fd is None
 
     def __enter__(self) -> "TlogWriter":
         return self
