@@ -22,7 +22,7 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 
 $(RUNTIME): pyproject.toml | $(BIN)/python
-	@echo "installing sitl-ctl's runtime into $(VENV) (once; numpy, numba, pymavlink, click, pygeomag)"
+	@echo "installing sitl-ctl's runtime into $(VENV) (once; numpy, numba, pymavlink, pyserial, click, pygeomag)"
 	@$(PIP) install --no-compile -e .
 	@touch $@
 

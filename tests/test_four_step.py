@@ -175,6 +175,7 @@ def test_sim_preset_tracks_a_step_in_continuous_time():
     assert np.max(log["tilt_deg"]) > 10.0  # and the step did make it tilt
 
 
+@pytest.mark.slow
 def test_sim_preset_converges_from_an_initial_error():
     ctl = make("thesis-4step-sim", mode="continuous")
     x0 = np.zeros(13)

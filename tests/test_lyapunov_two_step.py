@@ -135,8 +135,7 @@ def initial(rng, perr, ref=circle_ref, att_err=0.01):
     return x0
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("seed", [0] + [pytest.param(s, marks=pytest.mark.slow) for s in (1, 2, 3)])
 def test_V_nonincreasing_thesis_sim_gains(seed):
     """4.3.2 gains, set-point, 5 cm position error, RK4 at 2e-5 s over 0.3 s."""
     rng = np.random.default_rng(seed)
@@ -151,6 +150,7 @@ def test_V_nonincreasing_thesis_sim_gains(seed):
     assert Vs[-1] < 0.1 * Vs[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [4, 5])
 def test_V_nonincreasing_thesis_flight_gains(seed):
     """4.3.3 gains on a circle (R = 0.5 m, 1 rad/s), 0.3 m error, RK4 at 1e-4 s over 2 s."""

@@ -194,8 +194,8 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
     from sitl_ctl.outpaths import Report, check_dir, check_file
 
     if not (math.isfinite(duration_s) and 0 < duration_s <= MAX_DURATION_S):
-        raise click.BadParameter(f"must be in (0, {MAX_DURATION_S:g}] s (a run is held in memory), got {duration_s}",
-                                 param_hint="--duration")
+        raise click.BadParameter(f"must be > 0 and at most {MAX_DURATION_S:g} s (a run is held in memory), "
+                                 f"got {duration_s}", param_hint="--duration")
     if plot_dir is not None:
         require("matplotlib", "--plot")
     if mode == "continuous" and solver != "rk4":
