@@ -291,7 +291,7 @@ def test_rates_engage_in_hover_keeps_the_pilots_altitude(tmp_path):
     altitude stays the pilot's (it used to climb 10 -> 13.7 m in 1.5 s)."""
     from sitl_ctl.runtime.cli import run_fly
 
-    d = run_fly(output="rates", duration_s=3.0, trajectory="hover", log_dir=tmp_path)
+    d = run_fly(output="rates", altitude="pilot", duration_s=3.0, trajectory="hover", log_dir=tmp_path)
     assert d["end_reason"] == "duration" and not d["diverged"], d["end_detail"]
     a, meta = runlog.load(d["controller_log"])
     hover = meta["pipeline"]["vehicle_params"]["MOT_THST_HOVER"]
@@ -319,7 +319,8 @@ def test_rates_switch_from_stabilize_keeps_the_thrust(tmp_path):
         with open_link(v.url) as link:
             link.wait_heartbeat(10.0)
             ParamClient(link).set("GUID_OPTIONS", 8.0)
-        res = asyncio.run(_session(v, tmp_path, duration_s=3.0, cfg={"output": "rates", "trajectory": "hover"}).run())
+        res = asyncio.run(_session(v, tmp_path, duration_s=3.0, cfg={"output": "rates", "altitude": "pilot",
+                                                                       "trajectory": "hover"}).run())
     finally:
         v.stop()
     assert res.end_reason == "duration", res.detail

@@ -43,13 +43,16 @@ def _fmt(v, unit="", nd=3):
 def print_summary(d: dict) -> None:
     lp = d["loop"]
     lines = [
-        f"fly: {d['controller']} ({d['gains'] or 'default gains'}), {d['output']} output, {d['trajectory']}",
+        f"fly: {d['controller']} ({d['gains'] or 'default gains'}), {d['output']} output, {d['trajectory']}, "
+        f"altitude {d.get('altitude')}",
         f"  ended: {d['end_reason']} ({d.get('end_detail', '')})",
         f"  flown {_fmt(d.get('duration_s'), ' s', 2)}, {d['ticks']} ticks",
-        "  tracking (horizontal; altitude is the pilot's):",
+        "  tracking (horizontal):",
         f"    rmse {_fmt(d['rmse_position_m'], ' m')}   final {_fmt(d['final_position_error_m'], ' m')}   "
         f"max {_fmt(d['max_position_error_m'], ' m')}   max tilt {_fmt(d['max_tilt_deg'], ' deg', 1)}   "
         f"diverged {d['diverged']}",
+        f"  altitude ({'error to our target' if d.get('altitude') in ('hold', 'auto') else 'change since engage; the pilot holds it'}):"
+        f" rmse {_fmt(d.get('rmse_altitude_m'), ' m')}   max {_fmt(d.get('max_altitude_error_m'), ' m')}",
         f"  loop{' (lockstep: achieved = wall ticks per second)' if lp.get('lockstep') else ''}: "
         f"target {_fmt(lp.get('rate_hz_target'), ' Hz', 0)}  achieved {_fmt(lp.get('rate_hz_achieved'), ' Hz', 1)}"
         f"  jitter p50/p99 {_fmt(lp.get('jitter_p50_ms'), '', 3)}/{_fmt(lp.get('jitter_p99_ms'), ' ms', 3)}"
@@ -63,7 +66,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
             sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
             props_off=False, set_mode=None, status=None, vehicle_seed=0, realtime=False, trajectory_kw=None,
-            pilot_sticks=None) -> dict:
+            pilot_sticks=None, altitude=None) -> dict:
     """Run one session and return the JSON summary (the ``fly`` command's engine)."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
     from sitl_ctl.runtime.session import Session, SessionOptions
@@ -83,7 +86,8 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
                                  param_hint="--pilot-sticks")
     cfg = PipelineConfig(output=output, controller=controller, gains=gains, trajectory=trajectory,
                          trajectory_kw=dict(trajectory_kw or {}), rate_hz=rate_hz,
-                         time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run)
+                         time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run,
+                         altitude=altitude)
     log_dir = Path(log_dir) if log_dir else _default_log_dir()
     # Bad input is found before anything starts: the URL, the controller and its preset,
     # the trajectory (building a Pipeline checks the last three).
@@ -136,6 +140,11 @@ def _set_guid_options(url: str) -> None:
 @click.option("--output", type=click.Choice([m.value for m in OutputMode]), default="angles", show_default=True,
               help="angles: RC override roll/pitch/yaw (STABILIZE/ALT_HOLD); rates: SET_ATTITUDE_TARGET body rates "
                    "(GUIDED_NOGPS, GUID_OPTIONS bit 3); motors: per-motor PWM by (G.7)-(G.10) (SITL/props off).")
+@click.option("--altitude", type=click.Choice(["pilot", "hold", "auto"]), default=None,
+              help="pilot: the pilot's throttle passed through (the thesis's semi-automatic mode; default for angles); "
+                   "hold: throttle stick = climb rate as in ALT_HOLD, sitl-ctl holds the altitude on the thrust it "
+                   "sends (default for rates and motors); auto: the controller's own thrust (App. D), tracking "
+                   "the trajectory's altitude too (rates and motors).")
 @click.option("--controller", type=click.Choice(_CONTROLLERS), default=DEFAULT_CONTROLLER, show_default=True)
 @click.option("--gains", default=None, help="Gain preset name or TOML file (default: the controller's).")
 @click.option("--trajectory", default=None,
@@ -169,7 +178,7 @@ def _set_guid_options(url: str) -> None:
               help="Run the control loop under SCHED_FIFO (needs root or CAP_SYS_NICE): less jitter on a busy machine.")
 @click.option("--i-confirm-props-off", "props_off", is_flag=True,
               help="Required for --output motors against anything but the embedded vehicle.")
-def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s, log_dir,
+def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s, log_dir,
         json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m, estimator, set_mode,
         realtime, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
@@ -198,7 +207,7 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
                     engage_now=engage_now, dry_run=dry_run, sysid=sysid, engage_channel=engage_channel,
                     stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
                     set_mode=set_mode, status=_status_sink, realtime=realtime, trajectory_kw=trajectory_kw,
-                    pilot_sticks=pilot_sticks)
+                    pilot_sticks=pilot_sticks, altitude=altitude)
     except (ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     if sys.stderr.isatty():

@@ -10,8 +10,9 @@ vehicle settings each one needs).
   with the pilot. Every channel not driven is "ignore" (65535 on 1-8, 0 on 9-18). Beyond
   ANGLE_MAX the tilt vector is shortened keeping its direction (``encode.lean_sticks``).
 * ``rates`` (ArduPilot GUIDED_NOGPS, PX4 offboard): SET_ATTITUDE_TARGET with the attitude
-  ignored, body rates omega_alpha ((4.44) / (4.106)) and thrust = the pilot's throttle stick
-  read from RC_CHANNELS, as the 0..1 thrust STABILIZE would make of it (ArduCopter's
+  ignored, body rates omega_alpha ((4.44) / (4.106)) and a 0..1 thrust: with ``--altitude
+  hold``/``auto`` the altitude loop's (``sitl_ctl.control.altitude``); with ``pilot`` the
+  pilot's throttle stick read from RC_CHANNELS, as the 0..1 thrust STABILIZE would make of it (ArduCopter's
   throttle curve, mid stick = MOT_THST_HOVER: ``pilot_desired_throttle``; linear 0..1
   where MOT_THST_HOVER is unknown, e.g. PX4). ArduPilot reads ``thrust`` as a climb rate
   unless GUID_OPTIONS bit 3 (value 8) is set: ``check_rates_allowed`` refuses otherwise.
@@ -252,30 +253,38 @@ def pilot_desired_throttle(pwm_us: float, cfg: RatesSettings) -> float:
     through the same set_throttle_out and motor linearisation after this point."""
     if cfg.thst_hover is None:
         return throttle_fraction(pwm_us, cfg.throttle)
-    if not math.isfinite(pwm_us):
+    ctl, mid = throttle_control_in(pwm_us, cfg)
+    if not math.isfinite(ctl):
         return 0.0
-    lo, hi = int(cfg.throttle.min_us), int(cfg.throttle.max_us)
-    r = min(hi, max(lo, int(pwm_us)))
-    if cfg.throttle_reversed:
-        r = hi - (r - lo)
-    low = lo + int(cfg.throttle_dz_us)
-    if hi <= low:
-        return 0.0
-    ctl = 1000 * (r - low) // (hi - low) if r > low else 0
-    mid = 1000 * ((lo + hi) // 2 - low) // (hi - low)
-    mid = 500 if mid <= 0 or mid >= 1000 else mid
     thr_in = ctl * 0.5 / mid if ctl < mid else 0.5 + (ctl - mid) * 0.5 / (1000 - mid)
     thr_mid = min(0.6875, max(0.125, cfg.thst_hover))
     expo = min(1.0, max(-0.5, -(thr_mid - 0.5) / 0.375))
     return min(1.0, max(0.0, thr_in * (1.0 - expo) + expo * thr_in * thr_in * thr_in))
 
 
+def throttle_control_in(pwm_us: float, cfg: RatesSettings) -> tuple[float, int]:
+    """(control_in 0..1000, mid stick) of the throttle channel as ArduCopter computes them:
+    RC_Channel::pwm_to_range_dz above RCn_MIN + RCn_DZ (reversal applied) and
+    RC_Channel::get_control_mid (500 where degenerate). NaN control_in without a stick."""
+    lo, hi = int(cfg.throttle.min_us), int(cfg.throttle.max_us)
+    low = lo + int(cfg.throttle_dz_us)
+    if not math.isfinite(pwm_us) or hi <= low:
+        return math.nan, 500
+    r = min(hi, max(lo, int(pwm_us)))
+    if cfg.throttle_reversed:
+        r = hi - (r - lo)
+    ctl = 1000 * (r - low) // (hi - low) if r > low else 0
+    mid = 1000 * ((lo + hi) // 2 - low) // (hi - low)
+    return float(ctl), (500 if mid <= 0 or mid >= 1000 else mid)
+
+
 def rates_command(out: ControlOutput, pilot_throttle_us: float, cfg: RatesSettings, target_system: int = 1,
-                  target_component: int = 1, time_boot_ms: int = 0):
+                  target_component: int = 1, time_boot_ms: int = 0, thrust_frac: float | None = None):
     """SET_ATTITUDE_TARGET (``encode.attitude_target_rates``): omega_alpha clamped to
     +-max_rate, thrust = the pilot's throttle as ArduCopter's throttle curve makes it
-    (``pilot_desired_throttle``; linear 0..1 without MOT_THST_HOVER)."""
-    thr = pilot_desired_throttle(pilot_throttle_us, cfg)
+    (``pilot_desired_throttle``; linear 0..1 without MOT_THST_HOVER), or ``thrust_frac``
+    when the altitude loop sets it (``sitl_ctl.control.altitude``: hold, auto)."""
+    thr = pilot_desired_throttle(pilot_throttle_us, cfg) if thrust_frac is None else thrust_frac
     msg = encode.attitude_target_rates(target_system, target_component, out.omega_cmd_rad_s, thr, time_boot_ms,
                                        cfg.max_rate_rad_s)
     return msg, {"cmd.thrust_frac": thr}

@@ -22,7 +22,10 @@ bytes and rows are those of the straightforward code.
 
 The first ``tick`` is the engage: the reference is anchored where the vehicle is then
 (the thesis's semi-automatic mode: the desired position is held or moved horizontally from
-there; the altitude stays with the pilot) and the controller is reset.
+there; the altitude stays with the pilot) and the controller is reset. Where the thrust of
+a rates/motors command comes from is the altitude mode (``sitl_ctl.control.altitude``):
+the pilot's stick passed through (pilot), our altitude loop on the stick's climb rate
+(hold), or the controller's own u_t tracking the reference's altitude too (auto).
 """
 from __future__ import annotations
 
@@ -36,6 +39,7 @@ from sitl_ctl.link.encode import CommandError
 from sitl_ctl.records import (AttitudeSample, ControlOutput, GpsSample, ImuSample, LocalPositionSample,
                               MagSample, RcSample, ReferenceSample, VehicleState)
 from sitl_ctl.runtime import outputs as out_mod
+from sitl_ctl.control.altitude import AltitudeMode
 from sitl_ctl.runtime.outputs import AnglesSettings, MotorsSettings, OutputMode, RatesSettings
 
 __all__ = ["PipelineConfig", "Pipeline", "TickError", "AutopilotEstimator", "AnchoredReference", "CONSUMED_TYPES",
@@ -68,9 +72,24 @@ class PipelineConfig:
     max_tilt_deg: float = 30.0
     vehicle_params: dict = field(default_factory=dict)  # autopilot parameters read at preflight
     dry_run: bool = False
+    altitude: str | None = None  # pilot | hold | auto (sitl_ctl.control.altitude); None = the output's default
+    autopilot: str = "ardupilot"  # whose thrust semantics (ardupilot: angle boost; px4), set at preflight
 
     def __post_init__(self) -> None:
         OutputMode(self.output)
+        from sitl_ctl.control.altitude import AltitudeMode, default_altitude
+
+        if self.altitude is None:
+            object.__setattr__(self, "altitude", default_altitude(self.output))
+        try:
+            AltitudeMode(self.altitude)
+        except ValueError:
+            raise ValueError(f"altitude must be pilot, hold or auto, got {self.altitude!r}") from None
+        if self.output == OutputMode.ANGLES.value and self.altitude != AltitudeMode.PILOT.value:
+            raise ValueError(f"--altitude {self.altitude} needs --output rates or motors: angles leaves the "
+                             "throttle to the pilot (in ALT_HOLD the autopilot holds the altitude on it)")
+        if self.autopilot not in ("ardupilot", "px4"):
+            raise ValueError(f"autopilot must be 'ardupilot' or 'px4', got {self.autopilot!r}")
         if self.time_base not in ("wall", "lockstep"):
             raise ValueError(f"time_base must be 'wall' or 'lockstep', got {self.time_base!r}")
         if self.estimator not in ("autopilot", "ecf"):
@@ -312,7 +331,7 @@ class Pipeline:
         return build_controller(self.config.controller, self.vehicle, self.config.gains, opts)
 
     def set_vehicle_params(self, params: Mapping[str, float], target_system: int | None = None,
-                           target_component: int | None = None) -> None:
+                           target_component: int | None = None, autopilot: str | None = None) -> None:
         """Settle the output settings from the autopilot's parameters (read at preflight).
 
         Allowed until the first tick; the messages fed before it are kept, so a live session
@@ -323,6 +342,7 @@ class Pipeline:
             raise RuntimeError("vehicle parameters are fixed once the pipeline has ticked")
         vp = {str(k): float(v) for k, v in dict(params).items()}
         self.config = replace(self.config, vehicle_params=vp,
+                              autopilot=self.config.autopilot if autopilot is None else autopilot,
                               target_system=self.config.target_system if target_system is None else int(target_system),
                               target_component=(self.config.target_component if target_component is None
                                                 else int(target_component)))
@@ -333,6 +353,14 @@ class Pipeline:
         has_servo = all(f"SERVO{i}_FUNCTION" in vp for i in range(1, 5))
         self.motors = (MotorsSettings.from_params(vp) if self.mode is OutputMode.MOTORS and has_servo else None)
         self.throttle_ch = int(vp.get("RCMAP_THROTTLE", 3))
+        from sitl_ctl.control.altitude import AltitudeLoop, AltitudeMode, AltitudeSettings
+
+        self.altitude_mode = AltitudeMode(self.config.altitude)
+        self.altitude = None  # hold / auto: our altitude loop (sitl_ctl.control.altitude)
+        if self.altitude_mode is not AltitudeMode.PILOT:
+            self.altitude = AltitudeLoop(AltitudeSettings.from_params(self.config.altitude, vp, self.config.autopilot),
+                                         self.vehicle.mass_kg, self.vehicle.g_m_s2)
+            self._throttle_stick = RatesSettings.from_params(vp)  # the stick's calibration (hold)
 
     @property
     def driven_channels(self) -> tuple[int, ...]:
@@ -401,6 +429,23 @@ class Pipeline:
             return self.t0_vehicle_s + self.ticks * self.period_s
         return float(t_s)
 
+    def _altitude_given(self, state: VehicleState, ref: ReferenceSample, dt: float, first: bool) -> float | None:
+        """hold/auto: the thrust the controller is given (hold) or None (auto: its own u_t)."""
+        alt = self.altitude
+        q = state.q
+        self._cos_tilt = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
+        z, vz = float(state.p_ned_m[2]), float(state.v_ned_m_s[2])
+        if first:
+            alt.engage(-z)
+        stick_in, mid = math.nan, 500
+        if self.altitude_mode is AltitudeMode.HOLD:
+            thr = self.pilot_throttle_us()
+            if not math.isfinite(thr):
+                raise TickError(f"--altitude hold needs the pilot's throttle stick (RC channel {self.throttle_ch}) "
+                                "and none has arrived")
+            stick_in, mid = out_mod.throttle_control_in(thr, self._throttle_stick)
+        return alt.given_thrust_n(-z, -vz, self._cos_tilt, stick_in, mid, -float(ref.p[2]), -float(ref.v[2]), dt)
+
     def _thrust_n(self) -> tuple[float, float]:
         """(thrust given to the controller, P_set) -- the pilot's, in the semi-automatic mode.
 
@@ -450,10 +495,25 @@ class Pipeline:
         if first:
             self.controller.reset(state, ref)
         dt = self.period_s if first else min(max(t - self.t_prev_s, 0.0), 5.0 * self.period_s)
-        thrust_n, p_set = self._thrust_n()
+        alt = self.altitude
+        if alt is None:
+            thrust_n, p_set = self._thrust_n()
+        else:
+            thrust_n = self._altitude_given(state, ref, dt, first)
         out = self.controller.step(t, state, ref, dt, thrust_n)
         if not _all_finite(out.q_d, out.omega_cmd_rad_s, out.torque_nm):
             raise TickError(f"controller output is not finite at t = {t:.3f} s")
+        thrust_frac = None
+        alt_extra = {}
+        if alt is not None:  # the thrust sent, as a multiple of hover (bounded, finite)
+            scale = alt.scale(out.thrust_n if thrust_n is None else thrust_n)
+            if self.mixer is not None:
+                p_set = self.mixer.p_set_from_thrust(scale * self._weight_n)  # (G.4)-(G.5)
+            else:
+                thrust_frac = alt.thrust_fraction(scale, self._cos_tilt)
+            alt_extra = {"alt.target_m": alt.alt_t_m if self.altitude_mode is AltitudeMode.HOLD else -float(ref.p[2]),
+                         "alt.climb_target_m_s": alt.climb_t_m_s, "alt.hover_learn": alt.learn,
+                         "alt.thrust_scale": scale}
         pwm = None
         saturated = 0.0
         ts, tc = self.config.target_system, self.config.target_component
@@ -462,10 +522,11 @@ class Pipeline:
             if mode is OutputMode.ANGLES:
                 msg, extra = out_mod.angles_command(out, state, self.angles, ts, tc, self._stick_map)
             elif mode is OutputMode.RATES:
-                if not math.isfinite(self.pilot_throttle_us()):
-                    raise TickError("rates output needs the pilot's throttle (RC_CHANNELS) and none has arrived")
+                if thrust_frac is None and not math.isfinite(self.pilot_throttle_us()):
+                    raise TickError("rates output with --altitude pilot needs the pilot's throttle (RC_CHANNELS) "
+                                    "and none has arrived")
                 msg, extra = out_mod.rates_command(out, self.pilot_throttle_us(), self.rates, ts, tc,
-                                                   int(round((t - self.t_engage_s) * 1e3)))
+                                                   int(round((t - self.t_engage_s) * 1e3)), thrust_frac)
             else:
                 if self.motors is None:
                     raise TickError("motors output: SERVO1..4_FUNCTION were never read")
@@ -474,6 +535,8 @@ class Pipeline:
                 msg, extra = out_mod.motors_command(pwm, self.motors, ts, tc), {"p_set_us": p_set}
         except CommandError as exc:  # the encoder refuses anything non-finite
             raise TickError(str(exc)) from None
+        if alt_extra:
+            extra.update(alt_extra)
         self.ticks += 1
         self.t_prev_s = t
         rp, sp = ref.p, state.p_ned_m

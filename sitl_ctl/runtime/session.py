@@ -126,7 +126,7 @@ class SessionResult:
     def to_json(self) -> dict:
         p = self.config
         d = {"controller": p["controller"], "gains": p["gains"], "trajectory": p["trajectory"],
-             "output": p["output"], "duration_s": self.tracking.pop("duration_s", None)}
+             "output": p["output"], "altitude": p.get("altitude"), "duration_s": self.tracking.pop("duration_s", None)}
         d.update(self.tracking)
         d.update({"loop": self.loop, "end_reason": self.end_reason, "end_detail": self.detail, "tlog": self.tlog,
                   "controller_log": self.controller_log, "log_dir": self.log_dir, "ticks": self.ticks,
@@ -154,6 +154,17 @@ def stale_checked(cfg: PipelineConfig) -> tuple[str, ...]:
     if cfg.output != OutputMode.ANGLES.value:
         s.append("RC_CHANNELS")
     return tuple(s)
+
+
+def altitude_summary(arrays) -> dict:
+    """Altitude error RMSE and max (m): against our altitude target (``alt.target_m``, hold
+    and auto), else against the altitude at engage (pilot: how far the pilot's altitude moved)."""
+    alt = -np.asarray(arrays["p_ned_m"], dtype=float)[:, 2]
+    tgt = np.asarray(arrays["alt.target_m"], dtype=float) if "alt.target_m" in arrays else np.full_like(alt, alt[0])
+    e = (tgt - alt)[np.isfinite(tgt - alt)]
+    if not len(e):
+        return {"rmse_altitude_m": None, "max_altitude_error_m": None}
+    return {"rmse_altitude_m": float(np.sqrt(np.mean(e ** 2))), "max_altitude_error_m": float(np.abs(e).max())}
 
 
 def _msg_vehicle_time(msg) -> float | None:
@@ -362,7 +373,8 @@ class Session:
             pc = ParamClient(link)
             names = ["ANGLE_MAX", "RC_OVERRIDE_TIME", "GUID_OPTIONS", "SCHED_LOOP_RATE", "PILOT_Y_RATE",
                      "PILOT_Y_EXPO", "RCMAP_ROLL", "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW",
-                     "MOT_THST_HOVER"]  # rates: stick -> thrust by ArduCopter's curve (outputs.py)
+                     "MOT_THST_HOVER",  # rates: stick -> thrust by ArduCopter's curve (outputs.py)
+                     "PILOT_SPEED_UP", "PILOT_SPEED_DN", "THR_DZ"]  # --altitude hold (control/altitude.py)
             for n in names:
                 v = await pc.read_async(n, 0.3, 2)
                 if v is not None:
@@ -443,7 +455,8 @@ class Session:
             if fix is None or fix < 3:
                 raise PreflightError(f"no 3D GPS fix (fix_type {fix}); a position controller needs one")
             self.preflight["gps_fix_type"] = fix
-        self.pipeline.set_vehicle_params(params, link.target_system, link.target_component)
+        self.pipeline.set_vehicle_params(params, link.target_system, link.target_component,
+                                         "px4" if info.is_px4 else "ardupilot")
         self.cfg = self.pipeline.config
 
     _gps_fix: int | None = None
@@ -704,6 +717,7 @@ class Session:
         arrays = self.log.arrays()
         if len(self.log):
             tracking = tracking_summary(arrays, horizontal_only=True)
+            tracking.update(altitude_summary(arrays))
             tracking["duration_s"] = float(arrays["t_s"][-1] - arrays["t_s"][0])
         else:
             tracking = {k: None for k in ("rmse_position_m", "final_position_error_m", "max_position_error_m",

@@ -728,16 +728,11 @@ class VehicleSim:
 
     def _climb_from_stick(self) -> float:
         """Mode::get_pilot_desired_climb_rate() with THR_DZ, PILOT_SPEED_UP (m/s)."""
-        tc = self._throttle_control() * 1000.0
-        dz = float(self.param("THR_DZ"))
+        from sitl_ctl.control.altitude import pilot_climb_rate
+
         up = self.param("PILOT_SPEED_UP") * 0.01
         dn = (self.param("PILOT_SPEED_DN") or self.param("PILOT_SPEED_UP")) * 0.01
-        bottom, top = 500.0 - dz, 500.0 + dz
-        if tc < bottom:
-            return dn * (tc - bottom) / bottom
-        if tc > top:
-            return up * (tc - top) / (1000.0 - top)
-        return 0.0
+        return pilot_climb_rate(self._throttle_control() * 1000.0, 500.0, float(self.param("THR_DZ")), up, dn)
 
     def _vertical_thrust(self, climb_t: float, dt: float) -> float:
         """P position / PI velocity on altitude -> thrust (N), tilt-compensated."""
