@@ -134,7 +134,14 @@ class SessionResult:
         return d
 
 
-def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf) -> dict[str, float]:
+def needs_rc(cfg: PipelineConfig, engage_now: bool) -> bool:
+    """Whether the session needs the pilot's RC_CHANNELS: the engage switch, the stick
+    set-point, or a pilot throttle (altitude pilot/hold). ``--altitude auto`` engaged at
+    once needs none -- what an RC-less PX4 can fly."""
+    return not (engage_now and cfg.altitude == "auto" and cfg.trajectory not in ("sticks", "pilot"))
+
+
+def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = True) -> dict[str, float]:
     """Message -> requested rate (Hz). ATTITUDE_QUATERNION and SCALED_IMU belong to no
     ArduPilot SRn stream group, so SET_MESSAGE_INTERVAL is the only way to get them."""
     r = min(cfg.rate_hz, max_hz)
@@ -142,16 +149,18 @@ def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf) -> dict[str, f
          "GPS_RAW_INT": 5.0}
     if cfg.output != OutputMode.ANGLES.value:
         s["RC_CHANNELS"] = min(r, 50.0)  # the pilot's throttle goes into every command
+    if not rc:
+        del s["RC_CHANNELS"]
     if cfg.estimator == "ecf":
         s["SCALED_IMU"] = r
     return s
 
 
 # Streams whose staleness ends a session (GPS_RAW_INT is checked in preflight only).
-def stale_checked(cfg: PipelineConfig) -> tuple[str, ...]:
+def stale_checked(cfg: PipelineConfig, rc: bool = True) -> tuple[str, ...]:
     # ecf: the filter's inputs (the GPS fix's age is checked on the estimate, ``gps_stale_s``)
     s = ["SCALED_IMU"] if cfg.estimator == "ecf" else ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"]
-    if cfg.output != OutputMode.ANGLES.value:
+    if cfg.output != OutputMode.ANGLES.value and rc:
         s.append("RC_CHANNELS")
     return tuple(s)
 
@@ -165,6 +174,19 @@ def altitude_summary(arrays) -> dict:
     if not len(e):
         return {"rmse_altitude_m": None, "max_altitude_error_m": None}
     return {"rmse_altitude_m": float(np.sqrt(np.mean(e ** 2))), "max_altitude_error_m": float(np.abs(e).max())}
+
+
+def _px4_no_pilot(cfg: PipelineConfig, engage_now: bool) -> str:
+    need = []
+    if not engage_now:
+        need.append("the engage switch")
+    if cfg.altitude in ("pilot", "hold"):
+        need.append(f"the pilot's throttle (--altitude {cfg.altitude})")
+    if cfg.trajectory in ("sticks", "pilot"):
+        need.append("the pilot's sticks (--trajectory sticks)")
+    return ("this PX4 sends no RC_CHANNELS (it has no RC; a joystick's MANUAL_CONTROL is not read back as "
+            f"RC), so there is no pilot input for {' and '.join(need) or 'the session'}: fly --output rates "
+            "--altitude auto --engage-now")
 
 
 def _msg_vehicle_time(msg) -> float | None:
@@ -410,6 +432,15 @@ class Session:
         elif info.is_px4:
             if self.mode is not OutputMode.RATES:
                 raise PreflightError("PX4 takes no RC_CHANNELS_OVERRIDE for flight: use --output rates (offboard)")
+            from sitl_ctl.link.params import ParamClient
+            from sitl_ctl.link.px4 import OFFBOARD_PARAMS, offboard_report
+
+            pc = ParamClient(link)
+            for n in OFFBOARD_PARAMS:
+                v = await pc.read_async(n, 0.5, 2)
+                if v is not None:
+                    params[n] = v
+            self.preflight["px4_offboard"] = offboard_report(params).text
         else:
             raise PreflightError(f"unsupported autopilot {info.autopilot!r}")
         self.preflight["params"] = dict(params)
@@ -429,7 +460,8 @@ class Session:
                                      f"{' or '.join(allowed.values())}")
         # streams
         max_hz = 0.8 * params.get("SCHED_LOOP_RATE", 400.0) if info.is_ardupilot else math.inf
-        streams = needed_streams(self.cfg, max_hz)
+        self._rc = needs_rc(self.cfg, self.opts.engage_now)
+        streams = needed_streams(self.cfg, max_hz, self._rc)
         from sitl_ctl.link.connection import mavlink
 
         for name, hz in streams.items():
@@ -448,6 +480,8 @@ class Session:
         self.preflight["stream_hz"] = {n: round(v, 1) for n, v in rates.items()}
         self.preflight["stream_hz_requested"] = streams
         slow = [f"{n} {rates[n]:.1f} Hz < {0.7 * hz:.1f}" for n, hz in streams.items() if rates[n] < 0.7 * hz]
+        if info.is_px4 and any(x.startswith("RC_CHANNELS") for x in slow):
+            raise PreflightError(_px4_no_pilot(self.cfg, self.opts.engage_now))
         if slow:
             raise PreflightError("streams below 70% of the requested rate: " + "; ".join(slow))
         if self.opts.require_gps:
@@ -461,6 +495,27 @@ class Session:
 
     _gps_fix: int | None = None
     _servo_restore: dict | None = None
+    _rc = True
+    _offboard = None  # PX4: the OFFBOARD handover (sitl_ctl.link.px4)
+
+    async def _enter_offboard(self) -> None:
+        """PX4: stream the neutral setpoint, switch to OFFBOARD, see the ACK (link/px4.py)."""
+        from sitl_ctl.link.px4 import OffboardError, OffboardHandover
+        from sitl_ctl.runtime.outputs import yaw_of
+
+        def yaw():
+            est = self.pipeline.estimator
+            att = getattr(est, "att", None)
+            return yaw_of(att.q) if att is not None else math.nan
+
+        self._offboard = OffboardHandover(self.link, yaw,
+                                          self.cfg.vehicle_params.get("MPC_THR_HOVER", 0.5))
+        try:
+            await self._offboard.enter()
+        except OffboardError as exc:
+            self.stop(EndReason.PREFLIGHT_FAILED, str(exc))
+        self.preflight["offboard_ack_s"] = (None if self._offboard.t_switch is None
+                                            else round(time.monotonic() - self._offboard.t_switch, 3))
 
     async def _set_params(self, values: dict) -> None:
         """PARAM_SET each and wait for the echo, without blocking the loop."""
@@ -526,6 +581,8 @@ class Session:
             if self.end_reason is None:
                 self.phase = Phase.CONTROL
                 self._warm_up()
+                if self.link.vehicle.is_px4 and not self.cfg.dry_run:
+                    await self._enter_offboard()
                 if self._servo_restore:
                     await self._set_params({k: 58.0 + int(k[5]) for k in self._servo_restore})
                 with realtime_priority(self.opts.realtime) as rt:
@@ -569,7 +626,7 @@ class Session:
 
         opts, pipe, ticker = self.opts, self.pipeline, self.ticker
         self.switch_high_at_engage = self._switch_high()
-        checked = stale_checked(self.cfg)
+        checked = stale_checked(self.cfg, self._rc)
         engaged_vt = self.t_vehicle_s
         t_fault = None
         self._ingest()  # drain what piled up during the warm-up before the grid starts
@@ -595,6 +652,10 @@ class Session:
             stale = [(n, self._age(n)) for n in checked if self._age(n) > opts.stale_s]
             if stale:
                 self.stop(EndReason.STALE_STREAM, ", ".join(f"{n} {a:.3f} s old" for n, a in stale))
+                break
+            why = self._offboard.left_offboard() if self._offboard is not None else None
+            if why:
+                self.stop(EndReason.SWITCH, why)
                 break
             if opts.engage_now is False or self.switch_high_at_engage:
                 if not self._switch_high():
@@ -657,6 +718,15 @@ class Session:
         """Release every override at once and keep releasing for ``release_s``."""
         from sitl_ctl.link.connection import mavlink
 
+        if self._offboard is not None:  # PX4: out of OFFBOARD into a holding mode, seen on the vehicle
+            try:
+                said = await self._offboard.release()
+            except Exception as exc:
+                said = f"release interrupted: {type(exc).__name__}: {exc}"
+            self.detail += f"; {said}"
+            self.preflight["released_to"] = self._offboard.released_to
+            self.preflight["offboard_seen_after_s"] = self._offboard.switch_s
+            return
         if self.cfg.dry_run or self.pipeline is None or self.ticks == 0:
             return  # nothing was overridden
         chans = self.pipeline.driven_channels
