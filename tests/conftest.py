@@ -5,5 +5,7 @@ reproducible on any machine, as every other random generator in these tests is s
 """
 from hypothesis import settings
 
+pytest_plugins = ["sitl_px4"]
+
 settings.register_profile("sitl_ctl", derandomize=True, print_blob=True)
 settings.load_profile("sitl_ctl")

@@ -1,0 +1,171 @@
+"""`sitl-ctl fly --output rates` on a real PX4 SITL (SIH) through OFFBOARD (tests/sitl_px4.py).
+
+What is checked on the real firmware: PX4's INT32 parameters read back right (bytewise
+encoding); hover and a circle in OFFBOARD with ``--altitude auto`` (no pilot at all) within
+a stated RMSE; every release hands the vehicle to LOITER, seen on the vehicle by an
+independent MAVSDK peer -- after the duration, Ctrl-C, and a lost input stream; with
+sitl-ctl killed outright PX4's own offboard-loss failsafe takes it; a pilot-throttle
+altitude mode on an RC-less PX4 is refused with the reason.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from sitl_ctl.runtime.pipeline import PipelineConfig
+from sitl_ctl.runtime.session import Session, SessionOptions
+
+pytestmark = [pytest.mark.sitl, pytest.mark.integration]
+
+# Horizontal RMSE bounds on PX4 SIH (its 1 kg quad is not the thesis's 0.526 kg model; PX4's
+# own rate loop between us and the motors). The measured values are printed.
+HOVER_RMSE_M = 0.3
+CIRCLE_RMSE_M = 0.5
+ALT_RMSE_M = 0.3
+
+
+@pytest.fixture(autouse=True)
+def _bounded_wall_time():
+    from _wall_limit import wall_limit
+
+    with wall_limit(150):
+        yield
+
+
+def _fly(px4, tmp_path, **kw):
+    from sitl_ctl.runtime.cli import run_fly
+
+    args = dict(connect=px4.offboard_url, output="rates", altitude="auto", engage_now=True, trajectory="hover",
+                duration_s=6.0, log_dir=tmp_path)
+    args.update(kw)
+    return run_fly(**args)
+
+
+def test_px4_int32_parameters_read_bytewise(px4_sitl):
+    from sitl_ctl.link.connection import open_link
+    from sitl_ctl.link.params import ParamClient
+
+    with open_link(px4_sitl.offboard_url) as link:
+        link.wait_heartbeat(10.0)
+        pc = ParamClient(link)
+        assert pc.read("SYS_AUTOSTART") == 10040  # INT32: its bytes in the float field
+        assert pc.read("MAV_SYS_ID") == px4_sitl.sysid
+        assert pc.read("COM_OF_LOSS_T") > 0  # REAL32 as is
+
+
+def test_px4_hover_and_circle_in_offboard_with_auto_altitude(px4_airborne, tmp_path):
+    px4 = px4_airborne
+    d = _fly(px4, tmp_path / "hover", duration_s=6.0)
+    print(f"px4 hover: rmse {d['rmse_position_m']:.3f} m  max {d['max_position_error_m']:.3f} m  "
+          f"alt rmse {d['rmse_altitude_m']:.3f} m  loop {d['loop']['rate_hz_achieved']:.1f} Hz  {d['end_detail']}")
+    assert d["end_reason"] == "duration", d["end_detail"]
+    assert "RC_CHANNELS" not in d["preflight"]["stream_hz"]  # an RC-less PX4: not asked for
+    assert "COM_OF_LOSS_T" in d["preflight"]["params"] and "PX4 leaves OFFBOARD" in d["preflight"]["px4_offboard"]
+    assert d["preflight"]["released_to"] == "LOITER" and px4.flight_mode() == "HOLD"
+    assert d["rmse_position_m"] < HOVER_RMSE_M and d["rmse_altitude_m"] < ALT_RMSE_M
+    d = _fly(px4, tmp_path / "circle", duration_s=12.0, trajectory="circle")
+    print(f"px4 circle: rmse {d['rmse_position_m']:.3f} m  max {d['max_position_error_m']:.3f} m  "
+          f"alt rmse {d['rmse_altitude_m']:.3f} m  {d['end_detail']}")
+    assert d["end_reason"] == "duration", d["end_detail"]
+    assert d["preflight"]["released_to"] == "LOITER" and px4.flight_mode() == "HOLD"
+    assert d["rmse_position_m"] < CIRCLE_RMSE_M and d["rmse_altitude_m"] < ALT_RMSE_M
+
+
+def _session(px4, tmp_path, **kw):
+    cfg = PipelineConfig(output="rates", altitude="auto", trajectory="hover")
+    return Session(SessionOptions(url=px4.offboard_url, pipeline=cfg, log_dir=tmp_path, engage_now=True,
+                                  duration_s=30.0, **kw))
+
+
+def test_px4_ctrl_c_and_lost_stream_hand_back_to_loiter(px4_airborne, tmp_path):
+    px4 = px4_airborne
+    s = _session(px4, tmp_path / "sigint")
+
+    async def interrupt():
+        task = asyncio.ensure_future(s.run())
+        while s.ticks < 200:
+            await asyncio.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGINT)
+        return await task
+
+    res = asyncio.run(interrupt())
+    print("px4 ctrl-c:", res.end_reason, res.detail)
+    assert res.end_reason == "sigint" and res.preflight["released_to"] == "LOITER"
+    assert px4.flight_mode() == "HOLD"
+    # PX4's streams stop for 0.5 s (the process stopped): the session sees them stale,
+    # releases, and the LOITER request is taken once PX4 runs again.
+    s = _session(px4, tmp_path / "stale")
+
+    async def stall():
+        task = asyncio.ensure_future(s.run())
+        while s.ticks < 200:
+            await asyncio.sleep(0.01)
+        os.kill(px4.pid, signal.SIGSTOP)
+        await asyncio.sleep(0.5)
+        os.kill(px4.pid, signal.SIGCONT)
+        return await task
+
+    try:
+        res = asyncio.run(stall())
+    finally:
+        os.kill(px4.pid, signal.SIGCONT)
+    print("px4 stalled streams:", res.end_reason, res.detail)
+    assert res.end_reason in ("stale_stream", "heartbeat_lost"), res.detail
+    assert res.preflight["released_to"] == "LOITER"
+    assert px4.flight_mode() == "HOLD"
+
+
+def test_px4_offboard_loss_is_pxs_own_failsafe(px4_airborne, tmp_path):
+    """sitl-ctl killed (SIGKILL: no release at all): after COM_OF_LOSS_T PX4 leaves OFFBOARD
+    and flies COM_OBL_RC_ACT; set to 5 (Hold) here, as firmware_notes/px4.md advises."""
+    px4 = px4_airborne
+    from sitl_ctl.link.connection import open_link
+    from sitl_ctl.link.params import ParamClient
+    from pymavlink.dialects.v20 import common as mavlink
+
+    with open_link(px4.offboard_url) as link:
+        link.wait_heartbeat(10.0)
+        pc = ParamClient(link)
+        assert pc.set("COM_OBL_RC_ACT", 5, mavlink.MAV_PARAM_TYPE_INT32) == 5
+    js = tmp_path / "fly.json"
+    proc = subprocess.Popen([sys.executable, "-c", "from sitl_ctl.cli import main; main()", "fly", "--connect",
+                             px4.offboard_url, "--output", "rates", "--altitude", "auto", "--engage-now",
+                             "--duration", "30", "--log-dir", str(tmp_path / "log"), "--json", str(js)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        t0 = time.monotonic()
+        mode = None
+        while time.monotonic() - t0 < 40:  # wait until sitl-ctl has PX4 in OFFBOARD
+            mode = px4.flight_mode()
+            if mode == "OFFBOARD":
+                break
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.5)
+        assert mode == "OFFBOARD"
+        time.sleep(1.0)
+        proc.kill()
+        proc.wait(5.0)
+        t_kill = time.monotonic()
+        while time.monotonic() - t_kill < 10 and (mode := px4.flight_mode()) == "OFFBOARD":
+            time.sleep(0.2)
+        print(f"px4 after SIGKILL of sitl-ctl: {mode} {time.monotonic() - t_kill:.1f} s later")
+        assert mode == "HOLD"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5.0)
+
+
+def test_px4_pilot_throttle_modes_refused_without_rc(px4_sitl, tmp_path):
+    d = _fly(px4_sitl, tmp_path, altitude="hold", duration_s=1.0)
+    print("px4 hold:", d["end_detail"])
+    assert d["end_reason"] == "preflight_failed"
+    assert "no RC_CHANNELS" in d["end_detail"] and "--altitude auto" in d["end_detail"]
+    assert json.dumps(d)  # the summary stays serialisable
