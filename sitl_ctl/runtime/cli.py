@@ -59,6 +59,8 @@ def print_summary(d: dict) -> None:
         f"  overruns {lp.get('overruns')}  latency p99 {_fmt(lp.get('latency_p99_ms'), ' ms', 3)}",
         f"  logs: {d['tlog']}  {d['controller_log']}",
     ]
+    if d.get("preflight", {}).get("px4_offboard"):
+        lines.insert(2, f"  px4: {d['preflight']['px4_offboard']}")
     click.echo("\n".join(lines))
 
 
@@ -139,7 +141,8 @@ def _set_guid_options(url: str) -> None:
                    "Default: start the embedded vehicle and fly it.")
 @click.option("--output", type=click.Choice([m.value for m in OutputMode]), default="angles", show_default=True,
               help="angles: RC override roll/pitch/yaw (STABILIZE/ALT_HOLD); rates: SET_ATTITUDE_TARGET body rates "
-                   "(GUIDED_NOGPS, GUID_OPTIONS bit 3); motors: per-motor PWM by (G.7)-(G.10) (SITL/props off).")
+                   "(ArduCopter GUIDED_NOGPS with GUID_OPTIONS bit 3; PX4 OFFBOARD, entered at engage and left to "
+                   "LOITER at release); motors: per-motor PWM by (G.7)-(G.10) (SITL/props off).")
 @click.option("--altitude", type=click.Choice(["pilot", "hold", "auto"]), default=None,
               help="pilot: the pilot's throttle passed through (the thesis's semi-automatic mode; default for angles); "
                    "hold: throttle stick = climb rate as in ALT_HOLD, sitl-ctl holds the altitude on the thrust it "

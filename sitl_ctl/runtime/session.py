@@ -11,6 +11,12 @@
     RELEASE    every override released at once (0 on channels 1-8, 65534 on 9-18), the
                release repeated for ``release_s`` (0.5 s), the reason logged, the logs closed
 
+PX4 (``sitl_ctl.link.px4``): preflight reads the offboard failsafe (COM_OF_LOSS_T,
+COM_OBL_RC_ACT) and reports what PX4 will do if we stop; CONTROL starts by streaming a neutral
+setpoint and switching to OFFBOARD (checked on the ACK and the heartbeat); the vehicle leaving
+OFFBOARD ends the session; RELEASE asks for LOITER (POSCTL) until the heartbeat shows it.
+RC_CHANNELS is needed only for an engage switch, the stick set-point or a pilot throttle.
+
 Disengage on: the switch going low, Ctrl-C (SIGINT) / SIGTERM, the vehicle's heartbeat lost
 for 1 s, a needed stream older than ``stale_s`` (0.2 s), a NaN or an exception in the tick,
 the horizontal tracking error above ``max_error_m``, or the duration reached. ArduPilot's
