@@ -159,6 +159,14 @@ class Px4Sitl:
 
         return self._with_system(fn, 30.0)
 
+    def joystick(self, z: float | None, x: float = 0.0, y: float = 0.0, r: float = 0.0) -> None:
+        """The pilot's joystick on the GCS link (MAVSDK manual_control at 20 Hz, as QGC sends
+        it): z is the throttle 0..1, x/y/r -1..1; ``z=None`` lets go (PX4 then counts its
+        manual input as lost)."""
+        if self._gcs is None:
+            self._gcs = _Gcs(self.gcs_url)
+        self._gcs.joystick(None if z is None else (x, y, z, r))
+
     def takeoff(self, alt_m: float = TAKEOFF_ALT_M, timeout_s: float = 60.0) -> None:
         """Armed and holding (HOLD = AUTO.LOITER) at ``alt_m`` above home; no-op when already."""
         from mavsdk.asyncio.plugins.action import ActionAsync
@@ -209,13 +217,36 @@ class _Gcs:
             assert self.system is not None, "MAVSDK found no PX4 on its GCS port"
 
         asyncio.run_coroutine_threadsafe(connect(), self.loop).result(timeout_s)
+        self._sticks = None
+        self._stick_task = None
+
+    def joystick(self, sticks) -> None:
+        from mavsdk.asyncio.plugins.manual_control import ManualControlAsync
+
+        async def stream():
+            mc = ManualControlAsync(self.system)
+            while self._sticks is not None:
+                x, y, z, r = self._sticks
+                await mc.set_manual_control_input(x, y, z, r)
+                await asyncio.sleep(0.05)
+
+        def set_():
+            self._sticks = sticks
+            if sticks is not None and (self._stick_task is None or self._stick_task.done()):
+                self._stick_task = self.loop.create_task(stream())
+
+        self.loop.call_soon_threadsafe(set_)
 
     def run(self, fn, timeout_s: float):
         return asyncio.run_coroutine_threadsafe(asyncio.wait_for(fn(self.system), timeout_s), self.loop).result(
             timeout_s + 5.0)
 
     def close(self) -> None:
+        self.joystick(None)
+
         async def bye():
+            if self._stick_task is not None:
+                await asyncio.wait_for(self._stick_task, 2.0)
             if self.sdk is not None:
                 await self.sdk.__aexit__(None, None, None)
 

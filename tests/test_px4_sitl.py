@@ -78,10 +78,10 @@ def test_px4_hover_and_circle_in_offboard_with_auto_altitude(px4_airborne, tmp_p
     assert d["rmse_position_m"] < CIRCLE_RMSE_M and d["rmse_altitude_m"] < ALT_RMSE_M
 
 
-def _session(px4, tmp_path, **kw):
-    cfg = PipelineConfig(output="rates", altitude="auto", trajectory="hover")
+def _session(px4, tmp_path, altitude="auto", duration_s=30.0):
+    cfg = PipelineConfig(output="rates", altitude=altitude, trajectory="hover")
     return Session(SessionOptions(url=px4.offboard_url, pipeline=cfg, log_dir=tmp_path, engage_now=True,
-                                  duration_s=30.0, **kw))
+                                  duration_s=duration_s))
 
 
 def test_px4_ctrl_c_and_lost_stream_hand_back_to_loiter(px4_airborne, tmp_path):
@@ -90,7 +90,7 @@ def test_px4_ctrl_c_and_lost_stream_hand_back_to_loiter(px4_airborne, tmp_path):
 
     async def interrupt():
         task = asyncio.ensure_future(s.run())
-        while s.ticks < 200:
+        while s.ticks < 200 and not task.done():
             await asyncio.sleep(0.01)
         os.kill(os.getpid(), signal.SIGINT)
         return await task
@@ -105,7 +105,7 @@ def test_px4_ctrl_c_and_lost_stream_hand_back_to_loiter(px4_airborne, tmp_path):
 
     async def stall():
         task = asyncio.ensure_future(s.run())
-        while s.ticks < 200:
+        while s.ticks < 200 and not task.done():
             await asyncio.sleep(0.01)
         os.kill(px4.pid, signal.SIGSTOP)
         await asyncio.sleep(0.5)
@@ -163,9 +163,47 @@ def test_px4_offboard_loss_is_pxs_own_failsafe(px4_airborne, tmp_path):
             proc.wait(5.0)
 
 
-def test_px4_pilot_throttle_modes_refused_without_rc(px4_sitl, tmp_path):
-    d = _fly(px4_sitl, tmp_path, altitude="hold", duration_s=1.0)
-    print("px4 hold:", d["end_detail"])
+def test_px4_pilot_throttle_modes_refused_without_a_pilot(px4_sitl, tmp_path):
+    d = _fly(px4_sitl, tmp_path / "hold", altitude="hold", duration_s=1.0)
+    print("px4 hold, no pilot:", d["end_detail"])
     assert d["end_reason"] == "preflight_failed"
-    assert "no RC_CHANNELS" in d["end_detail"] and "--altitude auto" in d["end_detail"]
+    assert "no pilot input" in d["end_detail"] and "--altitude auto" in d["end_detail"]
+    d = _fly(px4_sitl, tmp_path / "angles", output="angles", altitude=None, duration_s=1.0)
+    assert d["end_reason"] == "preflight_failed" and "RC-loss failsafe" in d["end_detail"], d["end_detail"]
     assert json.dumps(d)  # the summary stays serialisable
+
+
+def test_px4_hold_flies_on_a_gcs_joysticks_throttle(px4_airborne, tmp_path):
+    """--altitude hold on PX4 with the pilot on a GCS joystick (MAVSDK manual_control, the
+    way QGC sends it): PX4 passes its manual input on as MANUAL_CONTROL; throttle at mid
+    holds the altitude, then 0.8 climbs. Last in the module: letting go of the joystick is
+    PX4's manual-control loss."""
+    px4 = px4_airborne
+    px4.joystick(0.5)
+    s = _session(px4, tmp_path, altitude="hold", duration_s=8.0)
+
+    async def fly():
+        task = asyncio.ensure_future(s.run())
+        while s.ticks < 400 and not task.done():
+            await asyncio.sleep(0.01)
+        px4.joystick(0.8)  # 0.8 of the stick: above the dead zone, climb
+        return await task
+
+    try:
+        res = asyncio.run(fly())
+    finally:
+        px4.joystick(0.5)
+    from sitl_ctl import runlog
+
+    a, _ = runlog.load(res.controller_log)
+    t = a["t_s"] - a["t_s"][0]
+    alt = -a["p_ned_m"][:, 2]
+    held = alt[(t > 1.0) & (t < 4.0)]
+    climb = alt[-1] - alt[t <= 4.0][-1]
+    print(f"px4 hold on a joystick: held {held.min():.2f}..{held.max():.2f} m, then climbed {climb:.2f} m in "
+          f"{t[-1] - 4.0:.1f} s; {res.end_reason}: {res.detail}")
+    assert res.end_reason == "duration", res.detail
+    assert "MANUAL_CONTROL" in res.preflight["stream_hz"]
+    assert held.max() - held.min() < 0.5
+    assert climb > 1.0  # 0.8 stick: (800 - 600) / 400 x MPC_Z_VEL_MAX_UP 3 m/s = 1.5 m/s
+    assert res.preflight["released_to"] in ("LOITER", "POSCTL")

@@ -15,6 +15,7 @@ compares it with the receive time to know each measurement's age and the link la
 | GPS_RAW_INT          | GpsSample                | degE7, mm AMSL; v None (no vertical speed), or (vel, cog, v_D = 0) with gps_raw_velocity |
 | LOCAL_POSITION_NED   | LocalPositionSample      | m, m/s NED                                      |
 | RC_CHANNELS          | RcSample                 | us; UINT16_MAX (unused) -> 0                    |
+| MANUAL_CONTROL       | RcSample                 | PX4's pilot input (RC or joystick) as RC us: ch1 roll 1500 + 0.4 y, ch2 pitch 1500 - 0.4 x, ch3 throttle 1100 + 0.8 z (z 0..1000), ch4 yaw 1500 + 0.4 r; stamped with the newest vehicle time (the message has none) |
 | HEARTBEAT            | VehicleInfo              | (connection.py)                                 |
 
 Body axes are FRD in all IMU messages, as the project's body frame. The accelerometer is
@@ -84,6 +85,7 @@ class Decoder:
             "GPS_RAW_INT": self._gps_raw_int,
             "LOCAL_POSITION_NED": self._local_position_ned,
             "RC_CHANNELS": self._rc_channels,
+            "MANUAL_CONTROL": self._manual_control,
             "HEARTBEAT": self._heartbeat,
         }
 
@@ -231,6 +233,18 @@ class Decoder:
         raw = [getattr(m, f"chan{i}_raw") for i in range(1, n + 1)]
         chans = tuple(0 if v == _UINT16_MAX else int(v) for v in raw)
         return RcSample(self._t_ms(m), chans)
+
+    def _manual_control(self, m, _t):
+        """PX4 streams its manual_control_setpoint (the pilot's sticks, from RC or a GCS
+        joystick) as MANUAL_CONTROL: the sticks as the PWM of a default-calibrated radio
+        (RCn 1100/1500/1900), so the pilot-input code reads both alike. INT16_MAX = axis absent."""
+        if self.last_boot_s is None:
+            return None
+        x, y, z, r = (int(m.x), int(m.y), int(m.z), int(m.r))
+        if z == 32767 or not (0 <= z <= 1000) or any(abs(v) > 1000 for v in (x, y, r) if v != 32767):
+            return None
+        c = lambda v, s: 1500 if v == 32767 else int(round(1500 + s * 0.4 * v))  # noqa: E731
+        return RcSample(self.last_boot_s, (c(y, 1), c(x, -1), int(round(1100 + 0.8 * z)), c(r, 1)))
 
     # -- identity --------------------------------------------------------------------
     def _heartbeat(self, m, t_rx) -> VehicleInfo | list | None:

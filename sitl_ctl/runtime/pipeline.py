@@ -119,7 +119,7 @@ class PipelineConfig:
 # so that, e.g., ArduPilot's default GLOBAL_POSITION_INT (the EKF's, not a GNSS fix) never
 # reaches the estimator as a GPS sample. Replay decodes exactly these.
 CONSUMED_TYPES = frozenset({"ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SCALED_IMU", "GPS_RAW_INT",
-                            "RC_CHANNELS"})
+                            "RC_CHANNELS", "MANUAL_CONTROL"})  # MANUAL_CONTROL: PX4's pilot input
 
 
 def decode_message(msg, decoder=None):

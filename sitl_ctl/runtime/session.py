@@ -147,9 +147,12 @@ def needs_rc(cfg: PipelineConfig, engage_now: bool) -> bool:
     return not (engage_now and cfg.altitude == "auto" and cfg.trajectory not in ("sticks", "pilot"))
 
 
-def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = True) -> dict[str, float]:
+def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = True,
+                   pilot: str = "RC_CHANNELS") -> dict[str, float]:
     """Message -> requested rate (Hz). ATTITUDE_QUATERNION and SCALED_IMU belong to no
-    ArduPilot SRn stream group, so SET_MESSAGE_INTERVAL is the only way to get them."""
+    ArduPilot SRn stream group, so SET_MESSAGE_INTERVAL is the only way to get them.
+    ``pilot``: the message carrying the pilot's sticks (PX4: MANUAL_CONTROL, its own
+    manual input from RC or joystick)."""
     r = min(cfg.rate_hz, max_hz)
     s = {"ATTITUDE_QUATERNION": r, "LOCAL_POSITION_NED": min(r, 50.0), "RC_CHANNELS": min(r, 20.0),
          "GPS_RAW_INT": 5.0}
@@ -157,17 +160,19 @@ def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = Tru
         s["RC_CHANNELS"] = min(r, 50.0)  # the pilot's throttle goes into every command
     if not rc:
         del s["RC_CHANNELS"]
+    elif pilot != "RC_CHANNELS":  # PX4 passes its pilot input on as it comes: a GCS joystick's 20 Hz
+        s[pilot] = min(s.pop("RC_CHANNELS"), 20.0)
     if cfg.estimator == "ecf":
         s["SCALED_IMU"] = r
     return s
 
 
 # Streams whose staleness ends a session (GPS_RAW_INT is checked in preflight only).
-def stale_checked(cfg: PipelineConfig, rc: bool = True) -> tuple[str, ...]:
+def stale_checked(cfg: PipelineConfig, rc: bool = True, pilot: str = "RC_CHANNELS") -> tuple[str, ...]:
     # ecf: the filter's inputs (the GPS fix's age is checked on the estimate, ``gps_stale_s``)
     s = ["SCALED_IMU"] if cfg.estimator == "ecf" else ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"]
     if cfg.output != OutputMode.ANGLES.value and rc:
-        s.append("RC_CHANNELS")
+        s.append(pilot)
     return tuple(s)
 
 
@@ -190,9 +195,8 @@ def _px4_no_pilot(cfg: PipelineConfig, engage_now: bool) -> str:
         need.append(f"the pilot's throttle (--altitude {cfg.altitude})")
     if cfg.trajectory in ("sticks", "pilot"):
         need.append("the pilot's sticks (--trajectory sticks)")
-    return ("this PX4 sends no RC_CHANNELS (it has no RC; a joystick's MANUAL_CONTROL is not read back as "
-            f"RC), so there is no pilot input for {' and '.join(need) or 'the session'}: fly --output rates "
-            "--altitude auto --engage-now")
+    return ("this PX4 has no pilot input (no MANUAL_CONTROL stream: no RC and no GCS joystick), so nothing "
+            f"gives {' and '.join(need) or 'the session'}: fly --output rates --altitude auto --engage-now")
 
 
 def _msg_vehicle_time(msg) -> float | None:
@@ -436,6 +440,13 @@ class Session:
             if "ANGLE_MAX" not in params:
                 raise PreflightError("could not read ANGLE_MAX: the angle scale of the sticks is unknown")
         elif info.is_px4:
+            if self.mode is OutputMode.ANGLES:
+                # PX4 does fly ALTCTL from our MANUAL_CONTROL, but then counts that stream as its
+                # RC: when it stops (every release, or sitl-ctl dying) PX4 flies its RC-loss
+                # failsafe, even from LOITER (seen: RTL 6 s after the last MANUAL_CONTROL).
+                raise PreflightError("angles on PX4 would be MANUAL_CONTROL sticks in ALTCTL, which PX4 takes as "
+                                     "its RC: every release would end in its RC-loss failsafe (NAV_RCL_ACT, RTL by "
+                                     "default). Use --output rates --altitude auto (OFFBOARD)")
             if self.mode is not OutputMode.RATES:
                 raise PreflightError("PX4 takes no RC_CHANNELS_OVERRIDE for flight: use --output rates (offboard)")
             from sitl_ctl.link.params import ParamClient
@@ -467,7 +478,11 @@ class Session:
         # streams
         max_hz = 0.8 * params.get("SCHED_LOOP_RATE", 400.0) if info.is_ardupilot else math.inf
         self._rc = needs_rc(self.cfg, self.opts.engage_now)
-        streams = needed_streams(self.cfg, max_hz, self._rc)
+        self._pilot = "MANUAL_CONTROL" if info.is_px4 else "RC_CHANNELS"
+        if info.is_px4 and not self.opts.engage_now:
+            raise PreflightError("on PX4 engage with --engage-now: the engage switch is an RC channel, and PX4 "
+                                 "passes on only its pilot's sticks (MANUAL_CONTROL)")
+        streams = needed_streams(self.cfg, max_hz, self._rc, self._pilot)
         from sitl_ctl.link.connection import mavlink
 
         for name, hz in streams.items():
@@ -486,7 +501,7 @@ class Session:
         self.preflight["stream_hz"] = {n: round(v, 1) for n, v in rates.items()}
         self.preflight["stream_hz_requested"] = streams
         slow = [f"{n} {rates[n]:.1f} Hz < {0.7 * hz:.1f}" for n, hz in streams.items() if rates[n] < 0.7 * hz]
-        if info.is_px4 and any(x.startswith("RC_CHANNELS") for x in slow):
+        if info.is_px4 and any(x.startswith("MANUAL_CONTROL") for x in slow):
             raise PreflightError(_px4_no_pilot(self.cfg, self.opts.engage_now))
         if slow:
             raise PreflightError("streams below 70% of the requested rate: " + "; ".join(slow))
@@ -502,6 +517,7 @@ class Session:
     _gps_fix: int | None = None
     _servo_restore: dict | None = None
     _rc = True
+    _pilot = "RC_CHANNELS"  # the message with the pilot's sticks (PX4: MANUAL_CONTROL)
     _offboard = None  # PX4: the OFFBOARD handover (sitl_ctl.link.px4)
 
     async def _enter_offboard(self) -> None:
@@ -632,7 +648,7 @@ class Session:
 
         opts, pipe, ticker = self.opts, self.pipeline, self.ticker
         self.switch_high_at_engage = self._switch_high()
-        checked = stale_checked(self.cfg, self._rc)
+        checked = stale_checked(self.cfg, self._rc, self._pilot)
         engaged_vt = self.t_vehicle_s
         t_fault = None
         self._ingest()  # drain what piled up during the warm-up before the grid starts
