@@ -133,6 +133,21 @@ def test_rc_channels_unused_are_zero():
     assert len(rc16.channels_us) == 16 and rc16.channels_us[8:] == (0,) * 8
 
 
+def test_manual_control_is_px4s_pilot_input_as_rc_pwm():
+    d = Decoder()
+    mc = lambda x, y, z, r: wire(mavlink.MAVLink_manual_control_message(1, x, y, z, r, 0))  # noqa: E731
+    assert d.decode(mc(0, 0, 500, 0)) == [] and d.bad["MANUAL_CONTROL"] == 1  # no vehicle time yet
+    d.decode(wire(mavlink.MAVLink_local_position_ned_message(4000, 0, 0, 0, 0, 0, 0)))
+    (rc,) = d.decode(mc(0, 0, 500, 0))
+    assert isinstance(rc, RcSample) and rc.channels_us == (1500, 1500, 1500, 1500) and rc.t_s == 4.0
+    (rc,) = d.decode(mc(1000, -1000, 1000, 500))  # stick forward, full left, full throttle, half right yaw
+    assert rc.channels_us == (1100, 1100, 1900, 1700)
+    (rc,) = d.decode(mc(32767, 32767, 0, 32767))  # INT16_MAX: axis absent (centred)
+    assert rc.channels_us == (1500, 1500, 1100, 1500)
+    for bad in ((0, 0, 32767, 0), (0, 0, -1, 0), (0, 0, 1001, 0), (2000, 0, 500, 0)):
+        assert d.decode(mc(*bad)) == []
+
+
 def test_heartbeat_vehicle_and_gcs():
     d = Decoder()
     hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
