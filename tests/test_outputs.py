@@ -138,6 +138,18 @@ def test_rates_command_and_guid_options_check():
     assert o.throttle_fraction(float("nan"), o.ThrottleCal()) == 0.0
 
 
+def test_px4_pilot_throttle_is_px4s_manual_throttle_curve():
+    """MPC_THR_CURVE 0 (default): stick 0 / mid / full = MPC_MANTHR_MIN / MPC_THR_HOVER /
+    MPC_THR_MAX, linear between; 1: linear from MPC_MANTHR_MIN to MPC_THR_MAX."""
+    cfg = o.RatesSettings.from_params({"MPC_THR_HOVER": 0.3, "MPC_MANTHR_MIN": 0.08, "MPC_THR_MAX": 1.0})
+    f = lambda pwm: o.pilot_desired_throttle(pwm, cfg)  # noqa: E731  (RC3 1100..1900: mid 1500)
+    assert (f(1100.0), f(1500.0), f(1900.0)) == pytest.approx((0.08, 0.3, 1.0))
+    assert f(1300.0) == pytest.approx(0.19) and f(1700.0) == pytest.approx(0.65)
+    lin = o.RatesSettings.from_params({"MPC_THR_HOVER": 0.3, "MPC_THR_CURVE": 1})
+    assert o.pilot_desired_throttle(1500.0, lin) == pytest.approx(0.54)
+    assert o.pilot_desired_throttle(float("nan"), cfg) == pytest.approx(0.08)  # no stick: PX4's minimum
+
+
 def test_motors_settings_from_servo_functions_and_command():
     params = {f"SERVO{i}_FUNCTION": 58.0 + i for i in range(1, 5)}
     cfg = o.MotorsSettings.from_params(params)

@@ -234,3 +234,11 @@ def test_px4_hold_flies_on_a_gcs_joysticks_throttle(px4_airborne, tmp_path):
     assert held.max() - held.min() < 0.5
     assert climb > 1.0  # 0.8 stick: (800 - 600) / 400 x MPC_Z_VEL_MAX_UP 3 m/s = 1.5 m/s
     assert res.preflight["released_to"] in ("LOITER", "POSCTL")
+    # --altitude pilot: the joystick's throttle through PX4's own curve (mid = MPC_THR_HOVER)
+    d = _fly(px4, tmp_path / "pilot", altitude="pilot", duration_s=2.0)
+    a, meta = runlog.load(d["controller_log"])
+    hover = meta["pipeline"]["vehicle_params"]["MPC_THR_HOVER"]
+    print(f"px4 pilot on a joystick at mid: thrust sent {a['cmd.thrust'].min():.3f}..{a['cmd.thrust'].max():.3f}, "
+          f"MPC_THR_HOVER {hover:g}; {d['end_reason']}: {d['end_detail']}")
+    assert d["end_reason"] == "duration" and d["preflight"]["released_to"] in ("LOITER", "POSCTL")
+    assert abs(a["cmd.thrust"] - hover).max() < 0.01

@@ -13,8 +13,8 @@ vehicle settings each one needs).
   ignored, body rates omega_alpha ((4.44) / (4.106)) and a 0..1 thrust: with ``--altitude
   hold``/``auto`` the altitude loop's (``sitl_ctl.control.altitude``); with ``pilot`` the
   pilot's throttle stick read from RC_CHANNELS, as the 0..1 thrust STABILIZE would make of it (ArduCopter's
-  throttle curve, mid stick = MOT_THST_HOVER: ``pilot_desired_throttle``; linear 0..1
-  where MOT_THST_HOVER is unknown, e.g. PX4). ArduPilot reads ``thrust`` as a climb rate
+  throttle curve, mid stick = MOT_THST_HOVER: ``pilot_desired_throttle``; on PX4 its own
+  manual throttle curve, mid stick = MPC_THR_HOVER; linear 0..1 where neither is known). ArduPilot reads ``thrust`` as a climb rate
   unless GUID_OPTIONS bit 3 (value 8) is set: ``check_rates_allowed`` refuses otherwise.
 * ``motors`` (the full thesis loop; SITL or props off only): per-motor PWM from tau by
   (G.7)-(G.10) with P_set = the pilot's throttle PWM (App. G: "P_set is the thrust input of
@@ -218,16 +218,25 @@ class RatesSettings:
     thst_hover: float | None = None
     throttle_dz_us: float = 30.0  # Copter::default_dead_zones: 30 on the throttle
     throttle_reversed: bool = False
+    # PX4 (MPC_THR_HOVER read): its manual throttle curve, thrust at stick 0, 0.5, 1
+    # (MulticopterAttitudeControl::throttle_curve: MPC_THR_CURVE 0 rescales mid stick to
+    # MPC_THR_HOVER; 1 is linear, the middle point then half way).
+    px4_curve: tuple[float, float, float] | None = None
 
     @staticmethod
     def from_params(params: Mapping[str, float]) -> "RatesSettings":
         ch = int(params.get("RCMAP_THROTTLE", 3))
         hover = params.get("MOT_THST_HOVER")
+        px4_curve = None
+        if params.get("MPC_THR_HOVER") is not None:
+            lo, hi = float(params.get("MPC_MANTHR_MIN", 0.08)), float(params.get("MPC_THR_MAX", 1.0))
+            mid = float(params["MPC_THR_HOVER"]) if int(params.get("MPC_THR_CURVE", 0)) != 1 else 0.5 * (lo + hi)
+            px4_curve = (lo, mid, hi)
         return RatesSettings(ThrottleCal(float(params.get(f"RC{ch}_MIN", 1100.0)),
                                          float(params.get(f"RC{ch}_MAX", 1900.0))), ch,
                              thst_hover=None if hover is None or not math.isfinite(hover) else float(hover),
                              throttle_dz_us=float(params.get(f"RC{ch}_DZ", 30.0)),
-                             throttle_reversed=bool(int(params.get(f"RC{ch}_REVERSED", 0))))
+                             throttle_reversed=bool(int(params.get(f"RC{ch}_REVERSED", 0))), px4_curve=px4_curve)
 
 
 def throttle_fraction(pwm_us: float, cal: ThrottleCal) -> float:
@@ -251,6 +260,10 @@ def pilot_desired_throttle(pwm_us: float, cfg: RatesSettings) -> float:
     normalisation, expo = -(thr_mid - 0.5) / 0.375 on thr_mid = MOT_THST_HOVER clamped to
     0.125..0.6875 (AP_MotorsMulticopter). MOT_THST_EXPO is not needed: both modes go
     through the same set_throttle_out and motor linearisation after this point."""
+    if cfg.px4_curve is not None:  # PX4: interpolateN over (stick 0, 0.5, 1)
+        f = throttle_fraction(pwm_us, cfg.throttle)
+        lo, mid, hi = cfg.px4_curve
+        return lo + (mid - lo) * 2.0 * f if f < 0.5 else mid + (hi - mid) * (2.0 * f - 1.0)
     if cfg.thst_hover is None:
         return throttle_fraction(pwm_us, cfg.throttle)
     ctl, mid = throttle_control_in(pwm_us, cfg)
