@@ -458,6 +458,11 @@ class Session:
                 if v is not None:
                     params[n] = v
             self.preflight["px4_offboard"] = offboard_report(params).text
+            loss_s = params.get("COM_OF_LOSS_T", 1.0)
+            if self.cfg.rate_hz < max(2.0, 4.0 / loss_s):  # PX4's proof of life: > 2 Hz, and
+                raise PreflightError(  # four setpoints inside COM_OF_LOSS_T
+                    f"--rate {self.cfg.rate_hz:g} Hz is too slow for OFFBOARD (PX4 wants > 2 Hz and leaves after "
+                    f"COM_OF_LOSS_T = {loss_s:g} s without a setpoint)")
         else:
             raise PreflightError(f"unsupported autopilot {info.autopilot!r}")
         self.preflight["params"] = dict(params)
