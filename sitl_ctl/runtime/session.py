@@ -458,7 +458,7 @@ class Session:
                 if v is not None:
                     params[n] = v
             self.preflight["px4_offboard"] = offboard_report(params).text
-            loss_s = params.get("COM_OF_LOSS_T", 1.0)
+            loss_s = max(float(params.get("COM_OF_LOSS_T", 1.0)), 1e-3)
             if self.cfg.rate_hz < max(2.0, 4.0 / loss_s):  # PX4's proof of life: > 2 Hz, and
                 raise PreflightError(  # four setpoints inside COM_OF_LOSS_T
                     f"--rate {self.cfg.rate_hz:g} Hz is too slow for OFFBOARD (PX4 wants > 2 Hz and leaves after "
