@@ -160,7 +160,7 @@ class Px4Sitl:
         return self._with_system(fn, 30.0)
 
     def joystick(self, z: float | None, x: float = 0.0, y: float = 0.0, r: float = 0.0) -> None:
-        """The pilot's joystick on the GCS link (MAVSDK manual_control at 20 Hz, as QGC sends
+        """The pilot's joystick on the GCS link (MAVSDK manual_control at 25 Hz, as a GCS sends
         it): z is the throttle 0..1, x/y/r -1..1; ``z=None`` lets go (PX4 then counts its
         manual input as lost)."""
         if self._gcs is None:
@@ -223,12 +223,14 @@ class _Gcs:
     def joystick(self, sticks) -> None:
         from mavsdk.asyncio.plugins.manual_control import ManualControlAsync
 
-        async def stream():
+        async def stream():  # 25 Hz on a deadline grid, as a GCS sends its joystick
             mc = ManualControlAsync(self.system)
+            t_next = self.loop.time()
             while self._sticks is not None:
                 x, y, z, r = self._sticks
                 await mc.set_manual_control_input(x, y, z, r)
-                await asyncio.sleep(0.05)
+                t_next += 0.04
+                await asyncio.sleep(max(0.0, t_next - self.loop.time()))
 
         def set_():
             self._sticks = sticks

@@ -67,7 +67,7 @@ POSCTL_MODE = custom_mode("POSCTL")
 HOLDING_MODES = (LOITER_MODE, POSCTL_MODE)
 
 # Read at preflight: the offboard failsafe, the pilot's input source, the thrust scale.
-OFFBOARD_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_RC_IN_MODE", "COM_RCL_EXCEPT", "NAV_RCL_ACT",
+OFFBOARD_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_RC_IN_MODE", "COM_RCL_EXCEPT", "NAV_RCL_ACT", "COM_RC_LOSS_T",
                    "MPC_THR_HOVER", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN",
                    "MPC_MANTHR_MIN", "MPC_THR_MAX", "MPC_THR_CURVE")  # --altitude pilot: PX4's throttle curve
 

@@ -243,6 +243,7 @@ class Session:
         self._vt_notified = -math.inf
         self._latest: dict[str, tuple] = {}  # newest message of each type (for the warm-up)
         self._wall_offset = time.time() - time.monotonic()  # fixed for the session
+        self._stale_limit: dict[str, float] = {}  # per-stream staleness limits other than stale_s
 
     # -- plumbing ---------------------------------------------------------------------
     def _open_link(self):
@@ -505,7 +506,12 @@ class Session:
                  for n, ts in times.items()}
         self.preflight["stream_hz"] = {n: round(v, 1) for n, v in rates.items()}
         self.preflight["stream_hz_requested"] = streams
-        slow = [f"{n} {rates[n]:.1f} Hz < {0.7 * hz:.1f}" for n, hz in streams.items() if rates[n] < 0.7 * hz]
+        # PX4 passes its pilot input on as it arrives (a joystick's rate): there it must flow
+        # (>= 5 Hz), and it is stale after PX4's own manual-control loss time, COM_RC_LOSS_T.
+        need = {n: (min(0.7 * hz, 5.0) if n == "MANUAL_CONTROL" else 0.7 * hz) for n, hz in streams.items()}
+        if "MANUAL_CONTROL" in streams:
+            self._stale_limit["MANUAL_CONTROL"] = max(self.opts.stale_s, params.get("COM_RC_LOSS_T", 0.5))
+        slow = [f"{n} {rates[n]:.1f} Hz < {need[n]:.1f}" for n in streams if rates[n] < need[n]]
         if info.is_px4 and any(x.startswith("MANUAL_CONTROL") for x in slow):
             raise PreflightError(_px4_no_pilot(self.cfg, self.opts.engage_now))
         if slow:
@@ -676,7 +682,7 @@ class Session:
                 self.stop(EndReason.HEARTBEAT_LOST, f"no vehicle heartbeat for {hb:.2f} s "
                                                     f"(t_v {self.t_vehicle_s:.3f}, last at {self.hb_vt:.3f})")
                 break
-            stale = [(n, self._age(n)) for n in checked if self._age(n) > opts.stale_s]
+            stale = [(n, self._age(n)) for n in checked if self._age(n) > self._stale_limit.get(n, opts.stale_s)]
             if stale:
                 self.stop(EndReason.STALE_STREAM, ", ".join(f"{n} {a:.3f} s old" for n, a in stale))
                 break
