@@ -11,6 +11,12 @@
     RELEASE    every override released at once (0 on channels 1-8, 65534 on 9-18), the
                release repeated for ``release_s`` (0.5 s), the reason logged, the logs closed
 
+PX4 (``sitl_ctl.link.px4``): preflight reads the offboard failsafe (COM_OF_LOSS_T,
+COM_OBL_RC_ACT) and reports what PX4 will do if we stop; CONTROL starts by streaming a neutral
+setpoint and switching to OFFBOARD (checked on the ACK and the heartbeat); the vehicle leaving
+OFFBOARD ends the session; RELEASE asks for LOITER (POSCTL) until the heartbeat shows it.
+RC_CHANNELS is needed only for an engage switch, the stick set-point or a pilot throttle.
+
 Disengage on: the switch going low, Ctrl-C (SIGINT) / SIGTERM, the vehicle's heartbeat lost
 for 1 s, a needed stream older than ``stale_s`` (0.2 s), a NaN or an exception in the tick,
 the horizontal tracking error above ``max_error_m``, or the duration reached. ArduPilot's
@@ -189,7 +195,7 @@ class SessionResult:
     def to_json(self) -> dict:
         p = self.config
         d = {"controller": p["controller"], "gains": p["gains"], "trajectory": p["trajectory"],
-             "output": p["output"], "duration_s": self.tracking.pop("duration_s", None)}
+             "output": p["output"], "altitude": p.get("altitude"), "duration_s": self.tracking.pop("duration_s", None)}
         d.update(self.tracking)
         d.update({"loop": self.loop, "end_reason": self.end_reason, "end_detail": self.detail, "tlog": self.tlog,
                   "controller_log": self.controller_log, "log_dir": self.log_dir, "ticks": self.ticks,
@@ -197,26 +203,63 @@ class SessionResult:
         return d
 
 
-def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf) -> dict[str, float]:
+def needs_rc(cfg: PipelineConfig, engage_now: bool) -> bool:
+    """Whether the session needs the pilot's RC_CHANNELS: the engage switch, the stick
+    set-point, or a pilot throttle (altitude pilot/hold). ``--altitude auto`` engaged at
+    once needs none -- what an RC-less PX4 can fly."""
+    return not (engage_now and cfg.altitude == "auto" and cfg.trajectory not in ("sticks", "pilot"))
+
+
+def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = True,
+                   pilot: str = "RC_CHANNELS") -> dict[str, float]:
     """Message -> requested rate (Hz). ATTITUDE_QUATERNION and SCALED_IMU belong to no
-    ArduPilot SRn stream group, so SET_MESSAGE_INTERVAL is the only way to get them."""
+    ArduPilot SRn stream group, so SET_MESSAGE_INTERVAL is the only way to get them.
+    ``pilot``: the message carrying the pilot's sticks (PX4: MANUAL_CONTROL, its own
+    manual input from RC or joystick)."""
     r = min(cfg.rate_hz, max_hz)
     s = {"ATTITUDE_QUATERNION": r, "LOCAL_POSITION_NED": min(r, 50.0), "RC_CHANNELS": min(r, 20.0),
          "GPS_RAW_INT": 5.0}
     if cfg.output != OutputMode.ANGLES.value:
         s["RC_CHANNELS"] = min(r, 50.0)  # the pilot's throttle goes into every command
+    if not rc:
+        del s["RC_CHANNELS"]
+    elif pilot != "RC_CHANNELS":  # PX4 passes its pilot input on as it comes: a GCS joystick's 20 Hz
+        s[pilot] = min(s.pop("RC_CHANNELS"), 20.0)
     if cfg.estimator == "ecf":
         s["SCALED_IMU"] = r
     return s
 
 
 # Streams whose staleness ends a session (GPS_RAW_INT is checked in preflight only).
-def stale_checked(cfg: PipelineConfig) -> tuple[str, ...]:
+def stale_checked(cfg: PipelineConfig, rc: bool = True, pilot: str = "RC_CHANNELS") -> tuple[str, ...]:
     # ecf: the filter's inputs (the GPS fix's age is checked on the estimate, ``gps_stale_s``)
     s = ["SCALED_IMU"] if cfg.estimator == "ecf" else ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"]
-    if cfg.output != OutputMode.ANGLES.value:
-        s.append("RC_CHANNELS")
+    if cfg.output != OutputMode.ANGLES.value and rc:
+        s.append(pilot)
     return tuple(s)
+
+
+def altitude_summary(arrays) -> dict:
+    """Altitude error RMSE and max (m): against our altitude target (``alt.target_m``, hold
+    and auto), else against the altitude at engage (pilot: how far the pilot's altitude moved)."""
+    alt = -np.asarray(arrays["p_ned_m"], dtype=float)[:, 2]
+    tgt = np.asarray(arrays["alt.target_m"], dtype=float) if "alt.target_m" in arrays else np.full_like(alt, alt[0])
+    e = (tgt - alt)[np.isfinite(tgt - alt)]
+    if not len(e):
+        return {"rmse_altitude_m": None, "max_altitude_error_m": None}
+    return {"rmse_altitude_m": float(np.sqrt(np.mean(e ** 2))), "max_altitude_error_m": float(np.abs(e).max())}
+
+
+def _px4_no_pilot(cfg: PipelineConfig, engage_now: bool) -> str:
+    need = []
+    if not engage_now:
+        need.append("the engage switch")
+    if cfg.altitude in ("pilot", "hold"):
+        need.append(f"the pilot's throttle (--altitude {cfg.altitude})")
+    if cfg.trajectory in ("sticks", "pilot"):
+        need.append("the pilot's sticks (--trajectory sticks)")
+    return ("this PX4 has no pilot input (no MANUAL_CONTROL stream: no RC and no GCS joystick), so nothing "
+            f"gives {' and '.join(need) or 'the session'}: fly --output rates --altitude auto --engage-now")
 
 
 def _msg_vehicle_time(msg) -> float | None:
@@ -263,6 +306,7 @@ class Session:
         self._vt_notified = -math.inf
         self._latest: dict[str, tuple] = {}  # newest message of each type (for the warm-up)
         self._wall_offset = time.time() - time.monotonic()  # fixed for the session
+        self._stale_limit: dict[str, float] = {}  # per-stream staleness limits other than stale_s
 
     # -- plumbing ---------------------------------------------------------------------
     def _open_link(self):
@@ -429,7 +473,8 @@ class Session:
             pc = ParamClient(link)
             names = ["ANGLE_MAX", "RC_OVERRIDE_TIME", "GUID_OPTIONS", "SCHED_LOOP_RATE", "PILOT_Y_RATE",
                      "PILOT_Y_EXPO", "RCMAP_ROLL", "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW",
-                     "MOT_THST_HOVER"]  # rates: stick -> thrust by ArduCopter's curve (outputs.py)
+                     "MOT_THST_HOVER",  # rates: stick -> thrust by ArduCopter's curve (outputs.py)
+                     "PILOT_SPEED_UP", "PILOT_SPEED_DN", "THR_DZ"]  # --altitude hold (control/altitude.py)
             for n in names:
                 v = await pc.read_async(n, 0.3, 2)
                 if v is not None:
@@ -463,8 +508,29 @@ class Session:
             if "ANGLE_MAX" not in params:
                 raise PreflightError("could not read ANGLE_MAX: the angle scale of the sticks is unknown")
         elif info.is_px4:
+            if self.mode is OutputMode.ANGLES:
+                # PX4 does fly ALTCTL from our MANUAL_CONTROL, but then counts that stream as its
+                # RC: when it stops (every release, or sitl-ctl dying) PX4 flies its RC-loss
+                # failsafe, even from LOITER (seen: RTL 6 s after the last MANUAL_CONTROL).
+                raise PreflightError("angles on PX4 would be MANUAL_CONTROL sticks in ALTCTL, which PX4 takes as "
+                                     "its RC: every release would end in its RC-loss failsafe (NAV_RCL_ACT, RTL by "
+                                     "default). Use --output rates --altitude auto (OFFBOARD)")
             if self.mode is not OutputMode.RATES:
                 raise PreflightError("PX4 takes no RC_CHANNELS_OVERRIDE for flight: use --output rates (offboard)")
+            from sitl_ctl.link.params import ParamClient
+            from sitl_ctl.link.px4 import OFFBOARD_PARAMS, offboard_report
+
+            pc = ParamClient(link)
+            for n in OFFBOARD_PARAMS:
+                v = await pc.read_async(n, 0.5, 2)
+                if v is not None:
+                    params[n] = v
+            self.preflight["px4_offboard"] = offboard_report(params).text
+            loss_s = max(float(params.get("COM_OF_LOSS_T", 1.0)), 1e-3)
+            if self.cfg.rate_hz < max(2.0, 4.0 / loss_s):  # PX4's proof of life: > 2 Hz, and
+                raise PreflightError(  # four setpoints inside COM_OF_LOSS_T
+                    f"--rate {self.cfg.rate_hz:g} Hz is too slow for OFFBOARD (PX4 wants > 2 Hz and leaves after "
+                    f"COM_OF_LOSS_T = {loss_s:g} s without a setpoint)")
         else:
             raise PreflightError(f"unsupported autopilot {info.autopilot!r}")
         self.preflight["params"] = dict(params)
@@ -484,7 +550,12 @@ class Session:
                                      f"{' or '.join(allowed.values())}")
         # streams
         max_hz = 0.8 * params.get("SCHED_LOOP_RATE", 400.0) if info.is_ardupilot else math.inf
-        streams = needed_streams(self.cfg, max_hz)
+        self._rc = needs_rc(self.cfg, self.opts.engage_now)
+        self._pilot = "MANUAL_CONTROL" if info.is_px4 else "RC_CHANNELS"
+        if info.is_px4 and not self.opts.engage_now:
+            raise PreflightError("on PX4 engage with --engage-now: the engage switch is an RC channel, and PX4 "
+                                 "passes on only its pilot's sticks (MANUAL_CONTROL)")
+        streams = needed_streams(self.cfg, max_hz, self._rc, self._pilot)
         from sitl_ctl.link.connection import mavlink
 
         for name, hz in streams.items():
@@ -502,7 +573,14 @@ class Session:
                  for n, ts in times.items()}
         self.preflight["stream_hz"] = {n: round(v, 1) for n, v in rates.items()}
         self.preflight["stream_hz_requested"] = streams
-        slow = [f"{n} {rates[n]:.1f} Hz < {0.7 * hz:.1f}" for n, hz in streams.items() if rates[n] < 0.7 * hz]
+        # PX4 passes its pilot input on as it arrives (a joystick's rate): there it must flow
+        # (>= 5 Hz), and it is stale after PX4's own manual-control loss time, COM_RC_LOSS_T.
+        need = {n: (min(0.7 * hz, 5.0) if n == "MANUAL_CONTROL" else 0.7 * hz) for n, hz in streams.items()}
+        if "MANUAL_CONTROL" in streams:
+            self._stale_limit["MANUAL_CONTROL"] = max(self.opts.stale_s, params.get("COM_RC_LOSS_T", 0.5))
+        slow = [f"{n} {rates[n]:.1f} Hz < {need[n]:.1f}" for n in streams if rates[n] < need[n]]
+        if info.is_px4 and any(x.startswith("MANUAL_CONTROL") for x in slow):
+            raise PreflightError(_px4_no_pilot(self.cfg, self.opts.engage_now))
         if slow:
             raise PreflightError("streams below 70% of the requested rate: " + "; ".join(slow))
         if self.opts.require_gps:
@@ -510,11 +588,34 @@ class Session:
             if fix is None or fix < 3:
                 raise PreflightError(f"no 3D GPS fix (fix_type {fix}); a position controller needs one")
             self.preflight["gps_fix_type"] = fix
-        self.pipeline.set_vehicle_params(params, link.target_system, link.target_component)
+        self.pipeline.set_vehicle_params(params, link.target_system, link.target_component,
+                                         "px4" if info.is_px4 else "ardupilot")
         self.cfg = self.pipeline.config
 
     _gps_fix: int | None = None
     _servo_restore: dict | None = None
+    _rc = True
+    _pilot = "RC_CHANNELS"  # the message with the pilot's sticks (PX4: MANUAL_CONTROL)
+    _offboard = None  # PX4: the OFFBOARD handover (sitl_ctl.link.px4)
+
+    async def _enter_offboard(self) -> None:
+        """PX4: stream the neutral setpoint, switch to OFFBOARD, see the ACK (link/px4.py)."""
+        from sitl_ctl.link.px4 import OffboardError, OffboardHandover
+        from sitl_ctl.runtime.outputs import yaw_of
+
+        def yaw():
+            est = self.pipeline.estimator
+            att = getattr(est, "att", None)
+            return yaw_of(att.q) if att is not None else math.nan
+
+        self._offboard = OffboardHandover(self.link, yaw,
+                                          self.cfg.vehicle_params.get("MPC_THR_HOVER", 0.5))
+        try:
+            await self._offboard.enter()
+        except OffboardError as exc:
+            self.stop(EndReason.PREFLIGHT_FAILED, str(exc))
+        self.preflight["offboard_ack_s"] = (None if self._offboard.t_switch is None
+                                            else round(time.monotonic() - self._offboard.t_switch, 3))
 
     async def _set_params(self, values: dict) -> None:
         """PARAM_SET each and wait for the echo, without blocking the loop."""
@@ -590,6 +691,8 @@ class Session:
                 with _speak_if_slow(self._notice, "compiling the controller and estimator kernels (first run "
                                                   "after an install; cached afterwards)"):
                     self._warm_up()
+                if self.link.vehicle.is_px4 and not self.cfg.dry_run:
+                    await self._enter_offboard()
                 if self._servo_restore:
                     await self._set_params({k: 58.0 + int(k[5]) for k in self._servo_restore})
                 with realtime_priority(self.opts.realtime) as rt:
@@ -658,7 +761,7 @@ class Session:
 
         opts, pipe, ticker = self.opts, self.pipeline, self.ticker
         self.switch_high_at_engage = self._switch_high()
-        checked = stale_checked(self.cfg)
+        checked = stale_checked(self.cfg, self._rc, self._pilot)
         engaged_vt = self.t_vehicle_s
         t_fault = None
         self._ingest()  # drain what piled up during the warm-up before the grid starts
@@ -688,9 +791,13 @@ class Session:
                 self.stop(EndReason.HEARTBEAT_LOST, f"no vehicle heartbeat for {hb:.2f} s "
                                                     f"(t_v {self.t_vehicle_s:.3f}, last at {self.hb_vt:.3f})")
                 break
-            stale = [(n, self._age(n)) for n in checked if self._age(n) > opts.stale_s]
+            stale = [(n, self._age(n)) for n in checked if self._age(n) > self._stale_limit.get(n, opts.stale_s)]
             if stale:
                 self.stop(EndReason.STALE_STREAM, ", ".join(f"{n} {a:.3f} s old" for n, a in stale))
+                break
+            why = self._offboard.left_offboard() if self._offboard is not None else None
+            if why:
+                self.stop(EndReason.SWITCH, why)
                 break
             if opts.engage_now is False or self.switch_high_at_engage:
                 if not self._switch_high():
@@ -755,6 +862,15 @@ class Session:
         """Release every override at once and keep releasing for ``release_s``."""
         from sitl_ctl.link.connection import mavlink
 
+        if self._offboard is not None:  # PX4: out of OFFBOARD into a holding mode, seen on the vehicle
+            try:
+                said = await self._offboard.release()
+            except Exception as exc:
+                said = f"release interrupted: {type(exc).__name__}: {exc}"
+            self.detail += f"; {said}"
+            self.preflight["released_to"] = self._offboard.released_to
+            self.preflight["offboard_seen_after_s"] = self._offboard.switch_s
+            return
         if self.cfg.dry_run or self.pipeline is None or self.ticks == 0:
             return  # nothing was overridden
         chans = self.pipeline.driven_channels
@@ -823,6 +939,7 @@ class Session:
         arrays = self.log.arrays()
         if len(self.log):
             tracking = tracking_summary(arrays, horizontal_only=True)
+            tracking.update(altitude_summary(arrays))
             tracking["duration_s"] = float(arrays["t_s"][-1] - arrays["t_s"][0])
         else:
             tracking = {k: None for k in ("rmse_position_m", "final_position_error_m", "max_position_error_m",
