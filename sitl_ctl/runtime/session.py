@@ -60,6 +60,7 @@ class EndReason(str, Enum):
     SIGINT = "sigint"
     SIGTERM = "sigterm"
     SIGHUP = "sighup"  # the terminal or SSH session closed
+    FOREIGN_CONTROL = "foreign_control"  # another party drives the channels we override
     STALLED = "stalled"  # our own loop did not run for longer than the stale limit
     SIGQUIT = "sigquit"
     HEARTBEAT_LOST = "heartbeat_lost"
@@ -83,7 +84,7 @@ EXIT_CODES: dict[EndReason, int] = {
     EndReason.PREFLIGHT_FAILED: EXIT_NOT_STARTED, EndReason.NOT_ENGAGED: EXIT_NOT_STARTED,
     EndReason.HEARTBEAT_LOST: EXIT_FAILSAFE, EndReason.STALE_STREAM: EXIT_FAILSAFE, EndReason.NAN: EXIT_FAILSAFE,
     EndReason.EXCEPTION: EXIT_FAILSAFE, EndReason.TRACKING_ERROR: EXIT_FAILSAFE, EndReason.LINK_LOST: EXIT_FAILSAFE,
-    EndReason.STALLED: EXIT_FAILSAFE,
+    EndReason.STALLED: EXIT_FAILSAFE, EndReason.FOREIGN_CONTROL: EXIT_FAILSAFE,
     EndReason.SIGINT: EXIT_INTERRUPTED, EndReason.SIGTERM: EXIT_INTERRUPTED, EndReason.SIGHUP: EXIT_INTERRUPTED,
     EndReason.SIGQUIT: EXIT_INTERRUPTED,
 }
@@ -355,6 +356,10 @@ class Session:
                 self.hb_vt = self.t_vehicle_s
             elif mtype == "RC_CHANNELS":
                 self.rc = tuple(int(getattr(msg, f"chan{i}_raw")) for i in range(1, 19))
+                if self._override_watch is not None and self.end_reason is None:
+                    why = self._override_watch.seen(self.rc)
+                    if why is not None:
+                        self.stop(EndReason.FOREIGN_CONTROL, why)
             elif mtype == "GPS_RAW_INT":
                 self._gps_fix = int(msg.fix_type)
             self._latest[mtype] = (t_rx, msg)
@@ -593,6 +598,7 @@ class Session:
         self.cfg = self.pipeline.config
 
     _gps_fix: int | None = None
+    _override_watch = None  # runtime.failsafe.ForeignOverrideWatch while we override RC (angles)
     _servo_restore: dict | None = None
     _rc = True
     _pilot = "RC_CHANNELS"  # the message with the pilot's sticks (PX4: MANUAL_CONTROL)
@@ -761,6 +767,10 @@ class Session:
 
         opts, pipe, ticker = self.opts, self.pipeline, self.ticker
         self.switch_high_at_engage = self._switch_high()
+        if self.cfg.output == OutputMode.ANGLES.value and not self.cfg.dry_run:
+            from sitl_ctl.runtime.failsafe import ForeignOverrideWatch
+
+            self._override_watch = ForeignOverrideWatch()
         checked = stale_checked(self.cfg, self._rc, self._pilot)
         engaged_vt = self.t_vehicle_s
         t_fault = None
@@ -827,6 +837,8 @@ class Session:
             if not self.cfg.dry_run:
                 for m in res.messages:
                     self._send(m, (t_us + 0.5) / 1e6)  # int(stamp * 1e6) == t_us in the tlog
+                    if self._override_watch is not None and m.get_type() == "RC_CHANNELS_OVERRIDE":
+                        self._override_watch.sent([getattr(m, f"chan{i}_raw") for i in range(1, 9)])
             elif self.lockstep:
                 self._send(mavlink.MAVLink_timesync_message(0, 0))
             t_sent = time.monotonic()
