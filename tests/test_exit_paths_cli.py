@@ -91,15 +91,20 @@ def test_compare_refuses_nan(tmp_path):
     assert r.exit_code == 2 and "finite" in r.output
 
 
+def _fly_until_engaged(tmp_path, *args):
+    proc = subprocess.Popen([sys.executable, "-c", "from sitl_ctl.cli import main; main()", "fly", "--log-dir", "log",
+                             *args], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    for line in proc.stderr:  # the status line starts once engaged
+        if line.startswith("t ") or time.monotonic() > deadline:
+            break
+    return proc
+
+
 @pytest.mark.slow
 def test_sighup_releases_and_keeps_the_logs(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-c", "from sitl_ctl.cli import main; main()", "fly", "--duration", "60",
-                             "--log-dir", "log"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _fly_until_engaged(tmp_path, "--duration", "60")
     try:
-        deadline = time.monotonic() + 120
-        for line in proc.stderr:  # the status line starts once engaged
-            if line.startswith("t ") or time.monotonic() > deadline:
-                break
         proc.send_signal(signal.SIGHUP)
         out, err = proc.communicate(timeout=60)
     finally:
@@ -133,16 +138,6 @@ def test_wrong_kinds_of_input_are_one_line_errors(tmp_path, args, says):
     (tmp_path / "bin.csv").write_bytes(np.random.default_rng(4).bytes(2048))
     r = CliRunner().invoke(main, [a.format(tmp=tmp_path) for a in args])
     assert r.exit_code != 0 and says in r.output and "Traceback" not in r.output, r.output
-
-
-def _fly_until_engaged(tmp_path, *args):
-    proc = subprocess.Popen([sys.executable, "-c", "from sitl_ctl.cli import main; main()", "fly", "--log-dir", "log",
-                             *args], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    for line in proc.stderr:  # the status line starts once engaged
-        if line.startswith("t ") or time.monotonic() > deadline:
-            break
-    return proc
 
 
 @pytest.mark.slow
