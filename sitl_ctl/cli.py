@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fly": ("sitl_ctl.runtime.cli:fly", "Fly the semi-automatic mode over MAVLink (SITL, a Pixhawk, or the embedded vehicle)."),
     "simulate": ("sitl_ctl.sim.cli:simulate", "Fly a controller offline on the thesis's quadrotor model."),
     "compare": ("sitl_ctl.compare:compare_cmd", "Every controller on the same flights: a Markdown table."),
+    "sweep": ("sitl_ctl.sweep.cli:sweep_cmd", "A grid or Monte-Carlo study of scenarios x controllers x presets, on Dask."),
     "replay": ("sitl_ctl.replay.cli:replay_cmd", "Replay a tlog through the estimator and controller."),
     "plot": ("sitl_ctl.plot:plot_cmd", "The thesis's figure set from a run log (.npz)."),
     "inertia": ("sitl_ctl.inertia:inertia_cmd", "Moment of inertia from a pendulum oscillation (2.10)."),

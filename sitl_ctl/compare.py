@@ -30,6 +30,11 @@ would touch the vehicle. 0.1 N s/m is our choice for a 0.5 kg 250-size quad (0.5
 
 The RMSE is over the whole run, 3-D, against P_d (``metrics.tracking_summary``); a run that
 diverges or fails is reported as such in the table, never silently dropped.
+
+The runs go to a Dask cluster (``sitl_ctl.cluster``: a local one of ``--jobs`` workers, or
+``--scheduler``'s), or stay in this process with ``--inline``; each carries its seed, so the
+numbers are the same wherever they ran. ``sitl-ctl sweep`` flies the same tasks over any grid
+of conditions, with this module's cases and metrics (``TASKS``, ``fly_and_score``).
 """
 from __future__ import annotations
 
@@ -38,7 +43,6 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from enum import Enum
 from pathlib import Path
@@ -183,14 +187,21 @@ def sim_config(case: Case):
     return SimConfig(**kw)
 
 
-def run_case(case: Case) -> CaseResult:
-    """Simulate one case; a failure is a row with its error, not an exception."""
+METRICS: tuple[str, ...] = ("rmse_position_m", "max_tilt_deg", "max_position_error_m", "final_position_error_m",
+                            "saturation_fraction")
+# summary keys that only some runs have (with an estimator in the loop, with the pilot's throttle)
+EXTRA_METRICS: tuple[str, ...] = ("attitude_error_rms_deg", "position_estimate_rms_m", "altitude_rmse_m")
+
+
+def fly_and_score(make_config: Callable[[], Any], out: Any) -> Any:
+    """Simulate ``make_config()`` and write its metrics into ``out`` (an object with the
+    fields of CaseResult's metrics: METRICS, diverged, error, diverged_at_s, diverged_reason,
+    wall_s, extra). A failure, building the config included, is recorded, never raised."""
     from sitl_ctl.sim.closed_loop import simulate
 
-    out = CaseResult(case.controller, case.task.value, case.condition.value, case.duration_s)
     t0 = time.perf_counter()
     try:
-        result = simulate(sim_config(case))
+        result = simulate(make_config())
         summary = dict(result.summary)
     except Exception as exc:  # report, do not lose the rest of the table
         out.error = f"{type(exc).__name__}: {exc}"
@@ -198,10 +209,11 @@ def run_case(case: Case) -> CaseResult:
         out.wall_s = time.perf_counter() - t0
         return out
     out.wall_s = time.perf_counter() - t0
-    for key in ("rmse_position_m", "max_tilt_deg", "max_position_error_m", "final_position_error_m",
-                "saturation_fraction"):
-        val = summary.get(key)
-        setattr(out, key, None if val is None or not math.isfinite(float(val)) else float(val))
+    for key in METRICS:
+        setattr(out, key, _finite(summary.get(key)))
+    for key in EXTRA_METRICS:
+        if key in summary:
+            out.extra[key] = _finite(summary[key])
     out.diverged = bool(summary.get("diverged", False))
     if out.diverged:
         t = result.arrays.get("t_s")
@@ -209,6 +221,22 @@ def run_case(case: Case) -> CaseResult:
         reason = summary.get("diverged_reason")
         out.diverged_reason = str(reason) if reason else None
     return out
+
+
+def _finite(val: Any) -> float | None:
+    return None if val is None or not math.isfinite(float(val)) else float(val)
+
+
+def run_case(case: Case) -> CaseResult:
+    """Simulate one case; a failure is a row with its error, not an exception."""
+    return fly_and_score(lambda: sim_config(case), CaseResult(case.controller, case.task.value,
+                                                              case.condition.value, case.duration_s))
+
+
+def failed_case(case: Case, exc: BaseException) -> CaseResult:
+    """The row of a case whose run never returned (its worker died, or the runner raised)."""
+    return CaseResult(case.controller, case.task.value, case.condition.value, case.duration_s,
+                      diverged=True, error=f"{type(exc).__name__}: {exc}")
 
 
 def cases_for(controllers: Sequence[str], tasks: Sequence[Task], conditions: Sequence[Condition],
@@ -221,31 +249,20 @@ def cases_for(controllers: Sequence[str], tasks: Sequence[Task], conditions: Seq
 
 def run_cases(cases: Sequence[Case], jobs: int = 1,
               progress: Callable[[int, int, Case, CaseResult], None] | None = None,
-              runner: Callable[[Case], CaseResult] = run_case) -> list[CaseResult]:
-    """Run every case (in a process pool when jobs > 1); results in the order of ``cases``."""
-    results: list[CaseResult | None] = [None] * len(cases)
-    done = 0
-    if jobs <= 1:
-        for i, case in enumerate(cases):
-            results[i] = runner(case)
-            done += 1
-            if progress:
-                progress(done, len(cases), case, results[i])
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(runner, case): i for i, case in enumerate(cases)}
-            for fut in as_completed(futures):
-                i = futures[fut]
-                try:
-                    results[i] = fut.result()
-                except Exception as exc:  # a worker that died
-                    c = cases[i]
-                    results[i] = CaseResult(c.controller, c.task.value, c.condition.value, c.duration_s,
-                                            diverged=True, error=f"{type(exc).__name__}: {exc}")
-                done += 1
-                if progress:
-                    progress(done, len(cases), cases[i], results[i])
-    return [r for r in results if r is not None]
+              runner: Callable[[Case], CaseResult] = run_case, scheduler: str | None = None,
+              inline: bool | None = None) -> list[CaseResult]:
+    """Run every case; results in the order of ``cases``.
+
+    On Dask (``sitl_ctl.cluster.run_all``): the cluster at ``scheduler``, or a local cluster of
+    ``jobs`` workers; in this process when ``inline`` (default: when ``jobs`` is 1 and there is
+    no scheduler). Each case carries its seed: the numbers do not depend on where it ran.
+    """
+    from sitl_ctl.cluster import run_all
+
+    if inline is None:
+        inline = jobs <= 1 and not scheduler
+    return run_all(runner, cases, scheduler=scheduler, workers=jobs, inline=inline, progress=progress,
+                   on_error=failed_case)
 
 
 # ---------------------------------------------------------------------------------------
@@ -337,7 +354,10 @@ def _progress(done: int, total: int, case: Case, r: CaseResult) -> None:
 @click.option("--duration", "duration_s", type=click.FloatRange(min=0.1), default=20.0, show_default=True,
               help="Simulated seconds per run.")
 @click.option("--jobs", type=click.IntRange(min=1), default=min(2, os.cpu_count() or 1), show_default=True,
-              help="Runs in parallel (a process pool).")
+              help="Workers of the local Dask cluster the runs go to (scheduler and workers on loopback).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Run on this existing Dask cluster instead of a local one (its workers need sitl-ctl).")
+@click.option("--inline", is_flag=True, help="Run in this process, one run after another, without Dask.")
 @click.option("--controller", "controllers", type=click.Choice(CONTROLLERS), multiple=True,
               help="Only these controllers (repeatable; default all four).")
 @click.option("--task", "tasks", type=click.Choice([t.value for t in Task]), multiple=True,
@@ -358,7 +378,8 @@ def _progress(done: int, total: int, case: Case, r: CaseResult) -> None:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random generator.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
               help="Also write every run's numbers as JSON to this file ('-': stdout, the table then to stderr).")
-def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], tasks: tuple[str, ...],
+def compare_cmd(duration_s: float, jobs: int, scheduler: str | None, inline: bool, controllers: tuple[str, ...],
+                tasks: tuple[str, ...],
                 conditions: tuple[str, ...], mode: str | None, rate_hz: float | None, drag_n_s_m: float,
                 inertia_scale: float, wind_m_s: float, seed: int, json_path: str | None) -> None:
     """Compare the four controllers on the same flights: a Markdown table of position RMSE and max tilt.
@@ -371,7 +392,8 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
 
     \b
       sitl-ctl compare --duration 20 --jobs 2 --json compare.json
-      sitl-ctl compare --duration 5 --task circle --controller two-step --controller cascade
+      sitl-ctl compare --duration 5 --task circle --controller two-step --controller cascade --inline
+      sitl-ctl compare --duration 20 --scheduler tcp://10.0.0.5:8786
     """
     from sitl_ctl.outpaths import Report, check_file
 
@@ -384,9 +406,15 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
     tks = [Task(t) for t in tasks] or list(Task)
     conds = [Condition(c) for c in conditions] or list(Condition)
     cases = cases_for(ctrls, tks, conds, duration_s, seed, mode, rate_hz, drag_n_s_m, inertia_scale, wind_m_s)
-    click.echo(f"compare: {len(cases)} runs of {duration_s:g} s on {jobs} process(es)", err=True)
+    from sitl_ctl.cluster import require_dask, where
+
+    if scheduler and inline:
+        raise click.UsageError("--scheduler and --inline exclude each other")
+    if not inline:
+        require_dask()
+    click.echo(f"compare: {len(cases)} runs of {duration_s:g} s on {where(scheduler, jobs, inline)}", err=True)
     t0 = time.perf_counter()
-    results = run_cases(cases, jobs=jobs, progress=_progress)
+    results = run_cases(cases, jobs=jobs, progress=_progress, scheduler=scheduler, inline=inline)
     wall = time.perf_counter() - t0
     table = markdown_table(results, ctrls, tks, conds, inertia_scale, wind_m_s)
     out = Report(json_path)

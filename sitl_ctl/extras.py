@@ -2,7 +2,8 @@
 
 The runtime (fly, replay, simulate with RK4, inertia from numbers or a record, bench) needs
 numpy, numba, pymavlink and click only. Figures need matplotlib, scipy's integrators need
-scipy: both come with the ``analysis`` extra (``pip install 'sitl-ctl[analysis]'``).
+scipy: both come with the ``analysis`` extra (``pip install 'sitl-ctl[analysis]'``). Running
+``compare`` and ``sweep`` on Dask needs the ``sweep`` extra (``sitl_ctl.cluster``).
 """
 from __future__ import annotations
 
@@ -19,15 +20,16 @@ class MissingExtra(click.ClickException):
     """An optional package that the asked-for work needs is not installed."""
 
 
-def require(module: str, purpose: str) -> None:
-    """Fail now, before any work, when ``module`` cannot be imported for ``purpose``."""
+def require(module: str, purpose: str, hint: str = ANALYSIS_HINT) -> None:
+    """Fail now, before any work, when ``module`` cannot be imported for ``purpose``
+    (``hint``: how to install the extra that has it)."""
     top = module.split(".")[0]
     try:
         found = importlib.util.find_spec(top) is not None
     except ImportError:
         found = False
     if not found:
-        raise MissingExtra(f"{purpose} needs {top}, which is not installed: {ANALYSIS_HINT}")
+        raise MissingExtra(f"{purpose} needs {top}, which is not installed: {hint}")
 
 
 def load(module: str, purpose: str) -> ModuleType:

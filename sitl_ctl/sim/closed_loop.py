@@ -123,6 +123,9 @@ class SimConfig:
     drag_n_s_m: float | None = None
     # (t_s, Ix, Iy, Iz): the plant's inertia jumps at t_s (section 4.4); the controller is not told.
     inertia_change: tuple[float, float, float, float] | None = None
+    # The plant's mass is this times the vehicle's from t = 0 (a payload, a battery of another
+    # size); the controller, the mixer and the pilot keep the vehicle's mass (they are not told).
+    plant_mass_scale: float = 1.0
     estimator: str = "truth"
     # False: the estimator runs beside the loop (logged and scored as est.*) while the
     # controller sees the truth: the estimator's accuracy on the trajectory, without feedback.
@@ -162,6 +165,8 @@ class SimConfig:
                f"estimator_warmup_s must be >= 0, got {self.estimator_warmup_s}")
         _check(self.drag_n_s_m is None or (math.isfinite(self.drag_n_s_m) and self.drag_n_s_m >= 0),
                f"drag_n_s_m must be >= 0, got {self.drag_n_s_m}")
+        _check(math.isfinite(self.plant_mass_scale) and self.plant_mass_scale > 0,
+               f"plant_mass_scale must be > 0, got {self.plant_mass_scale}")
         _check(len(self.initial_offset_ned_m) == 3 and all(math.isfinite(float(v)) for v in self.initial_offset_ned_m),
                "initial_offset_ned_m must be three finite numbers")
         if self.inertia_change is not None:
@@ -177,13 +182,14 @@ class SimConfig:
 
     @property
     def plant_vehicle(self) -> VehicleParams:
-        """The vehicle the plant flies: ``vehicle`` with the effective drag."""
+        """The vehicle the plant flies: ``vehicle`` with the effective drag and mass."""
         drag = self.drag_n_s_m
         if drag is None:
             drag = self.vehicle.linear_drag_n_s_m
             if drag == 0.0 and self.windy:
                 drag = DEFAULT_WIND_DRAG_N_S_M
-        return replace(self.vehicle, linear_drag_n_s_m=float(drag))
+        return replace(self.vehicle, linear_drag_n_s_m=float(drag),
+                       mass_kg=self.vehicle.mass_kg * float(self.plant_mass_scale))
 
     @property
     def substeps(self) -> int:
@@ -438,6 +444,7 @@ def simulate(config: SimConfig, progress: Callable[[float], None] | None = None)
         "options": asdict(config.options),
         "vehicle": asdict(veh),
         "plant_drag_n_s_m": config.plant_vehicle.linear_drag_n_s_m,
+        "plant_mass_kg": config.plant_vehicle.mass_kg,
         "seed": config.seed,
         "motor_order": "FR, BL, FL, BR (ArduCopter QUAD/X)",
     }
