@@ -92,7 +92,7 @@ def run_all(fn: Callable[[T], R], items: Sequence[T], *, scheduler: str | None =
             futures = client.map(fn, items, pure=False)
             index = {f.key: i for i, f in enumerate(futures)}
             done = 0
-            for fut in as_completed(futures):
+            for fut in as_completed(futures, loop=client.loop):
                 i = index[fut.key]
                 if fut.status == "error":
                     exc = fut.exception()

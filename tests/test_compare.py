@@ -1,4 +1,4 @@
-"""sitl-ctl compare: the scenario grid, the table, the pool, and a short real run."""
+"""sitl-ctl compare: the scenario grid, the table, Dask, and a short real run."""
 import json
 
 import pytest
@@ -42,11 +42,13 @@ def test_scenarios_are_feasible_references():
     assert C.condition_label(C.Condition.WIND_5, wind_m_s=2.5) == "wind 2.5 m/s"
 
 
-@pytest.mark.parametrize("jobs", [1, 2])
-def test_run_cases_keeps_order_and_reports_progress(jobs):
+@pytest.mark.parametrize("where", ["inline", "dask"])
+def test_run_cases_keeps_order_and_reports_progress(where, request):
     cases = C.cases_for(C.CONTROLLERS, [C.Task.CIRCLE], list(C.Condition), 1.0, 0)
     seen = []
-    res = C.run_cases(cases, jobs=jobs, progress=lambda d, n, c, r: seen.append((d, n)), runner=fake_runner)
+    scheduler = request.getfixturevalue("dask_scheduler") if where == "dask" else None
+    res = C.run_cases(cases, progress=lambda d, n, c, r: seen.append((d, n)), runner=fake_runner,
+                      scheduler=scheduler)
     assert [(r.controller, r.condition) for r in res] == [(c.controller, c.condition.value) for c in cases]
     assert sorted(seen) == [(i, len(cases)) for i in range(1, len(cases) + 1)]
 
@@ -101,7 +103,7 @@ def test_cli_bad_arguments():
 def test_short_real_run_through_the_command(tmp_path):
     # the real closed loop, 1 simulated second per run, baselines on one task
     out = tmp_path / "cmp.json"
-    r = CliRunner().invoke(main, ["compare", "--duration", "1", "--jobs", "1", "--controller", "cascade",
+    r = CliRunner().invoke(main, ["compare", "--duration", "1", "--inline", "--controller", "cascade",
                                   "--controller", "se3", "--task", "circle", "--json", str(out)])
     assert r.exit_code == 0, r.output
     doc = json.loads(out.read_text())
@@ -128,11 +130,25 @@ def test_wind_and_inertia_reach_the_plant():
     assert windy.rmse_position_m > 1.5 * calm.rmse_position_m
 
 
-def test_pool_and_inline_give_the_same_numbers():
+def test_dask_and_inline_give_the_same_numbers(dask_scheduler):
     # deterministic for a seed, whichever process runs it
     cases = C.cases_for(["cascade", "se3"], [C.Task.HOVER_GUSTS], [C.Condition.WIND_5], 1.5, 3)
-    a = C.run_cases(cases, jobs=1)
-    b = C.run_cases(cases, jobs=2)
+    a = C.run_cases(cases, inline=True)
+    b = C.run_cases(cases, scheduler=dask_scheduler)
     for x, y in zip(a, b):
         assert x.error is None and y.error is None
-        assert (x.rmse_position_m, x.max_tilt_deg) == (y.rmse_position_m, y.max_tilt_deg)
+        assert x.rmse_position_m > 0.01  # the wind and the gusts moved it: a number worth comparing
+        assert (x.rmse_position_m, x.max_tilt_deg, x.saturation_fraction) == \
+            (y.rmse_position_m, y.max_tilt_deg, y.saturation_fraction)
+
+
+def test_the_command_on_an_existing_cluster(dask_scheduler):
+    r = CliRunner().invoke(main, ["compare", "--duration", "1", "--controller", "cascade", "--task", "circle",
+                                  "--condition", "nominal", "--scheduler", dask_scheduler, "--json", "-"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert f"the Dask cluster at {dask_scheduler}" in r.stderr
+    inline = C.run_case(C.Case("cascade", C.Task.CIRCLE, C.Condition.NOMINAL, 1.0, 0))
+    assert doc["runs"][0]["rmse_position_m"] == inline.rmse_position_m
+    r = CliRunner().invoke(main, ["compare", "--inline", "--scheduler", dask_scheduler])
+    assert r.exit_code == 2 and "exclude each other" in r.output

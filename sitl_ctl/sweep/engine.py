@@ -121,15 +121,16 @@ def failed_run(run: Run, exc: BaseException) -> RunResult:
 
 
 def check_runs(runs: Sequence[Run]) -> None:
-    """Every run's SimConfig can be built (bad combinations fail now, not in a worker)."""
+    """Every run's SimConfig, and the plant it flies, can be built (bad combinations, like a
+    plant the motors cannot lift, fail now, not in a worker)."""
     from sitl_ctl.params import ParamError
     from sitl_ctl.sim.closed_loop import SimError
 
     for run in runs:
         try:
-            sim_config(run)
+            sim_config(run).plant_vehicle
         except (SimError, ParamError, ValueError) as exc:
-            raise ParamError(f"run {run.index} ({run.arm.label}, {run.scenario}): {exc}") from None
+            raise ParamError(f"run {run.index} ({run.arm.label}; {run.scenario.differences()}): {exc}") from None
 
 
 def run_study(study: Study, *, scheduler: str | None = None, workers: int = 2, inline: bool = False,

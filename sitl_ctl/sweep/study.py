@@ -83,6 +83,12 @@ class Scenario:
         _need(self.sensor_noise == 1.0 or self.estimator == "ecf", "sensor_noise",
               "acts through the sensors and the filter: set estimator = \"ecf\" with it")
 
+    def differences(self) -> str:
+        """The parameters that differ from the defaults, as ``name=value, ...``."""
+        d = Scenario()
+        return ", ".join(f"{f.name}={getattr(self, f.name)!r}" for f in fields(Scenario)
+                         if getattr(self, f.name) != getattr(d, f.name)) or "the defaults"
+
 
 PARAMS: tuple[str, ...] = tuple(f.name for f in fields(Scenario))
 _TYPES: dict[str, type] = {f.name: type(f.default) for f in fields(Scenario)}
@@ -405,10 +411,12 @@ def study_from_mapping(data: Mapping[str, Any], where: str = "", overrides: Mapp
     if isinstance(bins, bool) or not isinstance(bins, int):
         raise ParamError(f"{where}[plot] bins: expected an integer, got {bins!r}")
     try:
-        return Study(controllers=tuple(controllers), presets=tuple(presets), duration_s=float(duration), mode=mode,
-                     grid=grid, random=random, samples=int(pick("samples", samples)),
-                     random_seed=int(pick("random_seed", random_seed)),
-                     heatmap=tuple(heatmap) if heatmap else None, bins=int(bins))
+        study = Study(controllers=tuple(controllers), presets=tuple(presets), duration_s=float(duration), mode=mode,
+                      grid=grid, random=random, samples=int(pick("samples", samples)),
+                      random_seed=int(pick("random_seed", random_seed)),
+                      heatmap=tuple(heatmap) if heatmap else None, bins=int(bins))
+        study.runs()  # every scenario is valid (a bad grid value or draw is named now)
+        return study
     except ParamError as exc:
         raise ParamError(f"{where}{exc}") from None
 
