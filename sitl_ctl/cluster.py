@@ -30,6 +30,10 @@ SWEEP_HINT = "pip install 'sitl-ctl[sweep]' (in a checkout: .venv/bin/pip instal
 LOOPBACK = "127.0.0.1"
 
 
+class ClusterUnreachable(RuntimeError):
+    """No Dask scheduler answered at the address given."""
+
+
 def default_workers() -> int:
     return min(2, os.cpu_count() or 1)
 
@@ -61,7 +65,7 @@ def local_cluster(workers: int):
 
 def run_all(fn: Callable[[T], R], items: Sequence[T], *, scheduler: str | None = None, workers: int = 2,
             inline: bool = False, progress: Callable[[int, int, T, R], None] | None = None,
-            on_error: Callable[[T, BaseException], R] | None = None) -> list[R]:
+            on_error: Callable[[T, BaseException], R] | None = None, connect_timeout_s: float = 10.0) -> list[R]:
     """``[fn(item) for item in items]``, on Dask unless ``inline``; see the module docstring.
 
     ``progress(done, total, item, result)`` is called in this process as each run finishes
@@ -87,7 +91,12 @@ def run_all(fn: Callable[[T], R], items: Sequence[T], *, scheduler: str | None =
 
     cluster = None if scheduler else local_cluster(workers)
     try:
-        with Client(scheduler or cluster, set_as_default=False) as client:
+        try:
+            client = Client(scheduler or cluster, set_as_default=False, timeout=f"{connect_timeout_s}s")
+        except (OSError, TimeoutError) as exc:
+            raise ClusterUnreachable(f"no Dask scheduler answered at {scheduler} within {connect_timeout_s:g} s "
+                                     f"({type(exc).__name__}: {exc})") from None
+        with client:
             # pure=False: two equal items are still two runs (and a rerun is a rerun)
             futures = client.map(fn, items, pure=False)
             index = {f.key: i for i, f in enumerate(futures)}

@@ -406,7 +406,7 @@ def compare_cmd(duration_s: float, jobs: int, scheduler: str | None, inline: boo
     tks = [Task(t) for t in tasks] or list(Task)
     conds = [Condition(c) for c in conditions] or list(Condition)
     cases = cases_for(ctrls, tks, conds, duration_s, seed, mode, rate_hz, drag_n_s_m, inertia_scale, wind_m_s)
-    from sitl_ctl.cluster import require_dask, where
+    from sitl_ctl.cluster import ClusterUnreachable, require_dask, where
 
     if scheduler and inline:
         raise click.UsageError("--scheduler and --inline exclude each other")
@@ -414,7 +414,10 @@ def compare_cmd(duration_s: float, jobs: int, scheduler: str | None, inline: boo
         require_dask()
     click.echo(f"compare: {len(cases)} runs of {duration_s:g} s on {where(scheduler, jobs, inline)}", err=True)
     t0 = time.perf_counter()
-    results = run_cases(cases, jobs=jobs, progress=_progress, scheduler=scheduler, inline=inline)
+    try:
+        results = run_cases(cases, jobs=jobs, progress=_progress, scheduler=scheduler, inline=inline)
+    except ClusterUnreachable as exc:
+        raise click.ClickException(str(exc)) from None
     wall = time.perf_counter() - t0
     table = markdown_table(results, ctrls, tks, conds, inertia_scale, wind_m_s)
     out = Report(json_path)

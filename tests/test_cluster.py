@@ -40,3 +40,9 @@ def test_a_worker_that_dies_is_a_result_not_a_crash(dask_scheduler):
 def test_bad_worker_count():
     with pytest.raises(ValueError, match="workers"):
         cluster.run_all(square, [1], workers=0)
+
+
+def test_no_scheduler_at_the_address_is_one_clear_error():
+    # port 9 (discard) on loopback: nothing listens there
+    with pytest.raises(cluster.ClusterUnreachable, match="no Dask scheduler answered at tcp://127.0.0.1:9"):
+        cluster.run_all(square, [1], scheduler="tcp://127.0.0.1:9", connect_timeout_s=1.0)

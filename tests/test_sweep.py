@@ -278,3 +278,13 @@ def test_sweep_on_the_loopback_cluster_matches_inline_and_keeps_failures(dask_sc
     for i in (0, 2):
         assert remote[i].error is None and remote[i].rmse_position_m > 0.01
         assert (remote[i].rmse_position_m, remote[i].max_tilt_deg) == (local[i].rmse_position_m, local[i].max_tilt_deg)
+
+
+@pytest.mark.parametrize("name, runs", [("sweep-wind-inertia.toml", 96), ("sweep-monte-carlo.toml", 40 * 3)])
+def test_the_documented_studies_load(name, runs):
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "docs" / name
+    r = CliRunner().invoke(main, ["sweep", str(path), "--dry-run"])
+    assert r.exit_code == 0, r.output
+    assert f"sweep: {runs} runs" in r.stderr

@@ -181,7 +181,7 @@ def sweep_cmd(study_file, controllers, presets, duration_s, mode, grid, random, 
         from sitl_ctl.cluster import require_dask
 
         require_dask()
-    from sitl_ctl.cluster import where
+    from sitl_ctl.cluster import ClusterUnreachable, where
 
     arms = study.arms()
     click.echo(f"sweep: {len(runs)} runs ({len(runs) // len(arms)} scenarios x {len(arms)} controller/preset) "
@@ -191,7 +191,10 @@ def sweep_cmd(study_file, controllers, presets, duration_s, mode, grid, random, 
     progress = _progress_printer()
     progress.vary = study.varying()
     t0 = time.perf_counter()
-    results = engine.run_study(study, scheduler=scheduler, workers=jobs, inline=inline, progress=progress)
+    try:
+        results = engine.run_study(study, scheduler=scheduler, workers=jobs, inline=inline, progress=progress)
+    except ClusterUnreachable as exc:
+        raise click.ClickException(str(exc)) from None
     wall = time.perf_counter() - t0
     report = Report(json_path)
     summary = engine.summary_markdown(results)
