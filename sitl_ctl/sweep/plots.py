@@ -9,6 +9,7 @@ metric with one panel per arm on a shared colour scale, so the arms compare at a
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -99,9 +100,10 @@ def draw_heatmaps(cells: Cells, folder: str | Path) -> list[Path]:
              ("lost", cells.lost_fraction, "fraction of runs that lost control", "Reds", (0.0, 1.0), False))
     for name, data, title, cmap, lim, dark_low in specs:
         n = len(cells.arms)
-        cols = min(n, 3)
+        cols = n if n <= 3 else math.ceil(math.sqrt(n))
         rows = (n + cols - 1) // cols
-        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols + 0.8, 3.6 * rows + 0.6), squeeze=False)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols + 0.8, 3.6 * rows + 0.6), squeeze=False,
+                                 layout="constrained")
         finite = data[np.isfinite(data)]
         vmin, vmax = lim if lim else ((float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0))
         if vmax <= vmin:
