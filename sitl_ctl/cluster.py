@@ -7,7 +7,8 @@ of ``items``. Where it runs:
   import ``sitl_ctl``, the same version as here);
 - otherwise, with ``inline=False`` (what ``compare`` and ``sweep`` do by default): a Dask
   local cluster started for the call, ``workers`` processes of one thread each, scheduler and
-  workers on loopback (127.0.0.1) and no dashboard, closed again at the end;
+  workers on loopback (127.0.0.1), no dashboard (only the scheduler's health and metrics
+  HTTP endpoint, on loopback too), closed again at the end;
 - ``inline=True``: a plain loop in this process, no Dask (debugging, and the baseline of the
   per-run overhead, ``tools/bench_cluster.py``).
 
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from typing import Any, Callable, Sequence, TypeVar
 
 T = TypeVar("T")
@@ -59,8 +61,12 @@ def local_cluster(workers: int):
     CPU-bound Python; threads would share one interpreter lock), no dashboard."""
     from dask.distributed import LocalCluster
 
-    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host=LOOPBACK,
-                        dashboard_address=None, silence_logs=logging.ERROR)
+    with warnings.catch_warnings():
+        # The scheduler's small HTTP server (health, metrics) tries port 8787 and takes a free
+        # one when another cluster on this machine has it: nothing to tell the user.
+        warnings.filterwarnings("ignore", message=r"Port \d+ is already in use", category=UserWarning)
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host=LOOPBACK,
+                            dashboard_address=None, silence_logs=logging.ERROR)
 
 
 def run_all(fn: Callable[[T], R], items: Sequence[T], *, scheduler: str | None = None, workers: int = 2,

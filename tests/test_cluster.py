@@ -46,3 +46,20 @@ def test_no_scheduler_at_the_address_is_one_clear_error():
     # port 9 (discard) on loopback: nothing listens there
     with pytest.raises(cluster.ClusterUnreachable, match="no Dask scheduler answered at tcp://127.0.0.1:9"):
         cluster.run_all(square, [1], scheduler="tcp://127.0.0.1:9", connect_timeout_s=1.0)
+
+
+def test_the_default_starts_a_local_cluster():
+    assert cluster.run_all(square, [1, 2, 3], workers=1) == [1, 4, 9]
+    assert cluster.where(None, 1, False) == "a local Dask cluster of 1 worker(s)"
+
+
+def test_missing_dask_is_one_clear_error(monkeypatch):
+    import importlib.util
+
+    from sitl_ctl.extras import MissingExtra
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "distributed" else real(name, *a))
+    with pytest.raises(MissingExtra, match=r"sitl-ctl\[sweep\]"):
+        cluster.run_all(square, [1], workers=1)
+    assert cluster.run_all(square, [3], inline=True) == [9]  # --inline needs no Dask
