@@ -27,7 +27,7 @@ $(RUNTIME): pyproject.toml | $(BIN)/python
 	@touch $@
 
 $(TESTDEPS): pyproject.toml $(RUNTIME)
-	@echo "installing the test extras into $(VENV) (once; pytest, hypothesis, ahrs, MAVSDK, MAVProxy, matplotlib, scipy)"
+	@echo "installing the test extras into $(VENV) (once; pytest, hypothesis, ahrs, MAVSDK, MAVProxy, matplotlib, scipy, dask)"
 	@$(PIP) install --no-compile -e '.[test]'
 	@$(PIP) install --no-compile --no-deps '$(MAVPROXY)'
 	@touch $@
