@@ -5,5 +5,7 @@ reproducible on any machine, as every other random generator in these tests is s
 """
 from hypothesis import settings
 
+pytest_plugins = ["sitl_arducopter"]  # real ArduCopter SITL fixtures (SITL_CTL_ARDUCOPTER)
+
 settings.register_profile("sitl_ctl", derandomize=True, print_blob=True)
 settings.load_profile("sitl_ctl")

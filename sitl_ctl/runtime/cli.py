@@ -56,6 +56,14 @@ def print_summary(d: dict) -> None:
         f"  overruns {lp.get('overruns')}  latency p99 {_fmt(lp.get('latency_p99_ms'), ' ms', 3)}",
         f"  logs: {d['tlog']}  {d['controller_log']}",
     ]
+    to = d.get("preflight", {}).get("takeoff")
+    if to:
+        lines.insert(2, f"  takeoff: {to['altitude_m']:g} m in GUIDED, held at {to['held_at_m']:.2f} m "
+                        f"after {to['takeoff_s']:.1f} s")
+    ld = d.get("landing")
+    if ld:
+        lines.append(f"  landing: LAND, {'disarmed after %.1f s' % ld['land_s'] if ld.get('disarmed') else 'not disarmed'}"
+                     f"{' (' + ld['note'] + ')' if ld.get('note') else ''}")
     click.echo("\n".join(lines))
 
 
@@ -63,7 +71,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
             sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
             props_off=False, set_mode=None, status=None, vehicle_seed=0, realtime=False, trajectory_kw=None,
-            pilot_sticks=None) -> dict:
+            pilot_sticks=None, takeoff_m=None, land=False) -> dict:
     """Run one session and return the JSON summary (the ``fly`` command's engine)."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
     from sitl_ctl.runtime.session import Session, SessionOptions
@@ -78,6 +86,16 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
         raise click.ClickException(
             "the motors output drives the ESCs through RC passthrough, which ArduPilot applies even when "
             "disarmed: refusing unless the vehicle is SITL or has its propellers off (--i-confirm-props-off)")
+    if (takeoff_m is not None or land) and connect is None:
+        raise click.BadParameter("the embedded vehicle starts in the air: --takeoff and --land are for an "
+                                 "autopilot (--connect)", param_hint="--takeoff/--land")
+    if takeoff_m is not None:
+        if not (math.isfinite(takeoff_m) and 0.5 <= takeoff_m <= 100.0):
+            raise click.BadParameter("must be in [0.5, 100] m above home", param_hint="--takeoff")
+        if set_mode is False:
+            raise click.BadParameter("a takeoff ends in GUIDED: the session must switch to the output's mode",
+                                     param_hint="--no-set-mode")
+        set_mode = True
     if pilot_sticks is not None and connect is not None:
         raise click.BadParameter("a scripted pilot flies the embedded vehicle only (no --connect)",
                                  param_hint="--pilot-sticks")
@@ -109,7 +127,8 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
         opts = SessionOptions(url=connect, pipeline=cfg, duration_s=duration_s, log_dir=log_dir, sysid=sysid,
                               engage_now=bool(engage_now), engage_channel=engage_channel, stale_s=stale_s,
                               max_error_m=max_error_m, set_mode=bool(set_mode), props_off_confirmed=props_off,
-                              status=status, realtime=realtime, motors_handover=(mode is OutputMode.MOTORS and embedded is not None))
+                              status=status, realtime=realtime, motors_handover=(mode is OutputMode.MOTORS and embedded is not None),
+                              takeoff_m=takeoff_m, land=land)
         if mode is OutputMode.RATES and embedded is not None:
             _set_guid_options(connect)
         result = asyncio.run(Session(opts).run())
@@ -167,11 +186,17 @@ def _set_guid_options(url: str) -> None:
 @click.option("--set-mode/--no-set-mode", default=None, help="Ask the vehicle for the output's flight mode.")
 @click.option("--realtime", is_flag=True,
               help="Run the control loop under SCHED_FIFO (needs root or CAP_SYS_NICE): less jitter on a busy machine.")
+@click.option("--takeoff", "takeoff_m", type=float, default=None, metavar="ALT",
+              help="ArduCopter on the ground: wait for the EKF and a 3D fix, arm in GUIDED, take off to ALT m "
+                   "above home with the autopilot's own takeoff, then switch to the output's mode and engage. "
+                   "Refuses, quoting the autopilot's PreArm text, when the vehicle will not arm.")
+@click.option("--land", is_flag=True,
+              help="At the end (whatever ends the session, after the release): LAND and wait for the disarm.")
 @click.option("--i-confirm-props-off", "props_off", is_flag=True,
               help="Required for --output motors against anything but the embedded vehicle.")
 def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s, log_dir,
         json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m, estimator, set_mode,
-        realtime, props_off):
+        realtime, takeoff_m, land, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
     position from where the vehicle is at engage; the pilot keeps the throttle."""
     if not (math.isfinite(rate_hz) and 0 < rate_hz <= MAX_RATE_HZ):
@@ -198,7 +223,7 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
                     engage_now=engage_now, dry_run=dry_run, sysid=sysid, engage_channel=engage_channel,
                     stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
                     set_mode=set_mode, status=_status_sink, realtime=realtime, trajectory_kw=trajectory_kw,
-                    pilot_sticks=pilot_sticks)
+                    pilot_sticks=pilot_sticks, takeoff_m=takeoff_m, land=land)
     except (ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     if sys.stderr.isatty():

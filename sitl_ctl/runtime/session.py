@@ -11,6 +11,11 @@
     RELEASE    every override released at once (0 on channels 1-8, 65534 on 9-18), the
                release repeated for ``release_s`` (0.5 s), the reason logged, the logs closed
 
+From the ground (ArduCopter, ``takeoff_m``): after the parameter checks of PREFLIGHT, wait
+for the EKF position and a 3D fix, arm in GUIDED and take off with MAV_CMD_NAV_TAKEOFF,
+wait until the altitude holds, then switch to the output's mode. ``land``: after RELEASE
+(whatever ended the session) LAND, and wait for the vehicle to disarm on touchdown.
+
 Disengage on: the switch going low, Ctrl-C (SIGINT) / SIGTERM, the vehicle's heartbeat lost
 for 1 s, a needed stream older than ``stale_s`` (0.2 s), a NaN or an exception in the tick,
 the horizontal tracking error above ``max_error_m``, or the duration reached. ArduPilot's
@@ -106,6 +111,12 @@ class SessionOptions:
     status: Callable[[str], None] | None = None  # live status line sink (~2 Hz)
     realtime: bool = False  # SCHED_FIFO for the control phase (loop.realtime_priority)
     inject_fault: str | None = None  # tests only: "nan" | "exception" at 1 s after engage
+    # ArduCopter, from the ground: arm in GUIDED and take off to this height (m above home)
+    # before switching to the output's mode (link/ardupilot_flight.py); needs set_mode
+    takeoff_m: float | None = None
+    ready_timeout_s: float = 60.0  # takeoff: wait this long for the EKF position and a 3D fix
+    land: bool = False  # at the end, after the release: LAND, and wait for the disarm
+    land_timeout_s: float = 120.0
 
 
 @dataclass
@@ -122,6 +133,7 @@ class SessionResult:
     vehicle: str
     config: dict
     preflight: dict = field(default_factory=dict)
+    landing: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         p = self.config
@@ -130,7 +142,8 @@ class SessionResult:
         d.update(self.tracking)
         d.update({"loop": self.loop, "end_reason": self.end_reason, "end_detail": self.detail, "tlog": self.tlog,
                   "controller_log": self.controller_log, "log_dir": self.log_dir, "ticks": self.ticks,
-                  "releases_sent": self.releases_sent, "vehicle": self.vehicle, "preflight": self.preflight})
+                  "releases_sent": self.releases_sent, "vehicle": self.vehicle, "preflight": self.preflight,
+                  "landing": self.landing})
         return d
 
 
@@ -200,6 +213,8 @@ class Session:
         self._vt_notified = -math.inf
         self._latest: dict[str, tuple] = {}  # newest message of each type (for the warm-up)
         self._wall_offset = time.time() - time.monotonic()  # fixed for the session
+        self.signals = 0  # SIGINT/SIGTERM received (a second one ends a landing wait)
+        self.landing: dict[str, Any] = {}
 
     # -- plumbing ---------------------------------------------------------------------
     def _open_link(self):
@@ -403,13 +418,17 @@ class Session:
         self.preflight["params"] = dict(params)
         if self.mode is OutputMode.RATES:
             check_rates_allowed(info.autopilot, params)
+        if self.opts.takeoff_m is not None:  # after the checks above: never take off to refuse
+            await self._takeoff()
+            info = link.vehicle
         # flight mode
         allowed = _ARDUCOPTER_MODES[self.mode] if info.is_ardupilot else None
         if allowed is not None and info.custom_mode not in allowed:
             if self.opts.set_mode:
                 ack = await link.command_long_async(
                     176, (1, _PREFERRED_MODE[self.mode]), 1.0, 3)  # MAV_CMD_DO_SET_MODE, custom mode enabled
-                await self._pace(0.5, lambda: link.vehicle.custom_mode in allowed)
+                # HEARTBEAT comes at 1 Hz: the new mode shows up to a second after the ACK
+                await self._pace(1.5, lambda: link.vehicle.custom_mode in allowed)
                 if link.vehicle.custom_mode not in allowed:
                     raise PreflightError(f"vehicle refused mode {allowed[_PREFERRED_MODE[self.mode]]} (ack {ack})")
             else:
@@ -449,6 +468,38 @@ class Session:
     _gps_fix: int | None = None
     _servo_restore: dict | None = None
 
+    def _say(self, text: str) -> None:
+        if self.opts.status is not None:
+            self.opts.status(text)
+
+    async def _takeoff(self) -> None:
+        from sitl_ctl.link.ardupilot_flight import TakeoffError, takeoff
+
+        try:
+            self.preflight["takeoff"] = await takeoff(self.link, self.opts.takeoff_m,
+                                                      ready_timeout_s=self.opts.ready_timeout_s, say=self._say)
+        except TakeoffError as exc:
+            raise PreflightError(str(exc)) from None
+
+    async def _land(self) -> dict:
+        """LAND and wait for the disarm; a second SIGINT/SIGTERM ends the wait (not the landing)."""
+        from sitl_ctl.link.ardupilot_flight import land
+
+        v = self.link.vehicle
+        if v is None or not v.armed:
+            return {}  # nothing to land (never armed, or refused to)
+        if not v.is_ardupilot:
+            return {"disarmed": False, "note": "--land is ArduCopter's LAND mode; not sent"}
+        self._say("land: LAND, waiting for the touchdown and disarm (Ctrl-C again stops waiting)")
+        try:
+            return await land(self.link, self.opts.land_timeout_s, abort=lambda: self.signals >= 2)
+        except Exception as exc:  # a dead link: the vehicle is in whatever mode it was
+            return {"disarmed": False, "note": f"LAND not sent: {type(exc).__name__}: {exc}"}
+
+    def _on_signal(self, reason: EndReason, detail: str) -> None:
+        self.signals += 1
+        self.stop(reason, detail)
+
     async def _set_params(self, values: dict) -> None:
         """PARAM_SET each and wait for the echo, without blocking the loop."""
         from sitl_ctl.link.connection import mavlink
@@ -473,7 +524,7 @@ class Session:
         installed = []
         for sig, reason in ((signal.SIGINT, EndReason.SIGINT), (signal.SIGTERM, EndReason.SIGTERM)):
             try:
-                loop.add_signal_handler(sig, self.stop, reason, f"received {sig.name}")
+                loop.add_signal_handler(sig, self._on_signal, reason, f"received {sig.name}")
                 installed.append(sig)
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
@@ -525,6 +576,8 @@ class Session:
                 if self.link is not None and not self.link.closed and self.phase in (Phase.CONTROL, Phase.WAIT):
                     self.phase = Phase.RELEASE
                     await self._release()
+                if self.opts.land and self.link is not None and not self.link.closed:
+                    self.landing = await self._land()
             finally:
                 if reader_fd is not None:
                     try:
@@ -711,8 +764,8 @@ class Session:
             tracking.update({"saturation_fraction": 0.0, "diverged": False, "duration_s": 0.0})
         (self.log_dir / "session.json").write_text(json.dumps(
             {"pipeline": self.cfg.to_dict(), "end_reason": reason.value, "detail": self.detail,
-             "loop": loop_summary, "preflight": self.preflight}, indent=2, default=str))
+             "loop": loop_summary, "preflight": self.preflight, "landing": self.landing}, indent=2, default=str))
         veh = self.link.vehicle.describe() if self.link is not None and self.link.vehicle is not None else ""
         return SessionResult(reason.value, self.detail, loop_summary, tracking, str(self.tlog_path),
                              str(self.runlog_path), str(self.log_dir), self.ticks, self.releases_sent, veh,
-                             self.cfg.to_dict(), self.preflight)
+                             self.cfg.to_dict(), self.preflight, self.landing)
