@@ -55,9 +55,7 @@ def _fly(field, name, *args, signal_after_s=None, sig=None, pause_sitl_s=None, t
             if pause_sitl_s is not None:
                 field.sitl.pause()
                 try:
-                    p.wait(pause_sitl_s)
-                except subprocess.TimeoutExpired:
-                    pass
+                    time.sleep(pause_sitl_s)
                 finally:
                     field.sitl.resume()
         stdout, stderr = p.communicate(timeout=timeout_s)
@@ -85,11 +83,11 @@ def _wait_engaged(field, p, timeout_s):
     raise AssertionError("the vehicle never showed our roll/pitch override")
 
 
-def _assert_handed_back(field, t_exit, alt0_m):
+def _assert_handed_back(field, t_exit, alt0_m, frozen_s=0.0):
     """On the vehicle: ALT_HOLD, armed, RC1/2/4 at the radio again before the command
-    exited, within 1 s of our last override seen, and the altitude held."""
-    s = field.pilot.wait(lambda s: s["rc"] is not None and s["rc"][0] == s["rc"][1] == s["rc"][3] == RADIO_US,
-                         3.0, "released on RC1/2/4")
+    exited, within 1 s (plus the time the vehicle was frozen) of our last override seen, and
+    the altitude held."""
+    s = field.pilot.wait(_released, 3.0, "released on RC1/2/4")
     assert s["mode"] == ALT_HOLD and s["armed"], s
     rc = field.pilot.seen.rc
     ours = [t for t, ch in rc if ch[0] != RADIO_US or ch[1] != RADIO_US]
@@ -97,15 +95,20 @@ def _assert_handed_back(field, t_exit, alt0_m):
     t_last = ours[-1]
     t_rel = next(t for t, ch in rc if t > t_last and ch[0] == ch[1] == ch[3] == RADIO_US)
     assert t_rel <= t_exit, "released only after the command exited: ArduPilot's timeout, not ours"
-    assert t_rel - t_last < 1.0, (t_rel - t_last)
+    assert t_rel - t_last < 1.0 + frozen_s, (t_rel - t_last)
     time.sleep(1.0)
     s = field.pilot.now()
     assert s["mode"] == ALT_HOLD and s["armed"] and abs(s["alt_m"] - alt0_m) < 1.5, (s, alt0_m)
 
 
+def _released(s) -> bool:
+    return s["rc"] is not None and s["rc"][0] == s["rc"][1] == s["rc"][3] == RADIO_US
+
+
 def _hovering(field):
-    s = field.pilot.wait(lambda s: s["mode"] == ALT_HOLD and s["armed"] and s["alt_m"] > 2.0, 5.0,
-                         "hovering in ALT_HOLD")
+    """The shared vehicle as every test must leave it (a failed one cannot make the next fail)."""
+    s = field.pilot.wait(lambda s: s["mode"] == ALT_HOLD and s["armed"] and s["alt_m"] > 2.0 and _released(s),
+                         5.0, "hovering in ALT_HOLD, released")
     return s["alt_m"]
 
 
@@ -119,3 +122,127 @@ def test_hover_holds_position_and_hands_back(arducopter_hover):
     assert d["rmse_position_m"] < 0.3 and d["max_position_error_m"] < 0.6
     assert d["loop"]["overruns"] <= 0.01 * d["ticks"]
     _assert_handed_back(f, t_exit, alt0)
+
+
+def test_circle_is_tracked(arducopter_hover):
+    """The default circle (R 1 m, 0.5 rad/s, spin-up first): one lap and a bit."""
+    f = arducopter_hover
+    alt0 = _hovering(f)
+    d, code, out, t_exit = _fly(f, "circle", "--engage-now", "--trajectory", "circle", "--duration", "15")
+    assert code == 0 and d["end_reason"] == "duration", out
+    print("circle rmse", d["rmse_position_m"], "max", d["max_position_error_m"], "tilt", d["max_tilt_deg"])
+    assert d["rmse_position_m"] < 0.15 and d["max_position_error_m"] < 0.4 and not d["diverged"]
+    _assert_handed_back(f, t_exit, alt0)
+
+
+@pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "sigint"), (signal.SIGTERM, "sigterm")])
+def test_signal_hands_back(arducopter_hover, sig, reason):
+    """Ctrl-C (SIGINT) and SIGTERM to the ``fly`` process, 2 s into control."""
+    f = arducopter_hover
+    alt0 = _hovering(f)
+    d, code, out, t_exit = _fly(f, reason, "--engage-now", "--trajectory", "circle", "--duration", "30",
+                                signal_after_s=2.0, sig=sig)
+    assert d["end_reason"] == reason, out
+    assert d["releases_sent"] > 0 and 1.5 < d["duration_s"] < 10.0
+    _assert_handed_back(f, t_exit, alt0)
+
+
+def test_tracking_error_hands_back(arducopter_hover):
+    """The default step (1 m north from 1 s to 3 s; tracked here with a lag under 0.1 m)
+    flown with a 0.06 m error bound (hover stays within 0.03 m): it trips during the step."""
+    f = arducopter_hover
+    alt0 = _hovering(f)
+    d, code, out, t_exit = _fly(f, "tracking", "--engage-now", "--trajectory", "step", "--duration", "20",
+                                "--max-error", "0.06")
+    assert d["end_reason"] == "tracking_error", out
+    print("tracking error exit:", d["end_detail"], "after", d["duration_s"], "s")
+    assert 1.0 < d["duration_s"] < 3.5  # during the step, not in the hover before it
+    _assert_handed_back(f, t_exit, alt0)
+
+
+def test_engage_switch_low_hands_back(arducopter_hover):
+    """The pilot's engage switch (RC7, by an RC override from the GCS link: ArduPilot takes
+    overrides from any link whose system id is MAV_GCS_SYSID) engages and disengages."""
+    f = arducopter_hover
+    alt0 = _hovering(f)
+    f.pilot.engage_us = 2000
+    try:
+        out = f.log_dir / "switch"
+        out.mkdir(exist_ok=True)
+        p = subprocess.Popen(fly_cmd(f.ctl_url, "--trajectory", "circle", "--duration", "30",
+                                     "--log-dir", str(out / "log"), "--json", str(out / "fly.json")),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fly_env())
+        try:
+            _wait_engaged(f, p, 40.0)
+            time.sleep(2.0)
+            f.pilot.engage_us = 1000
+            stdout, stderr = p.communicate(timeout=20)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        t_exit = time.monotonic()
+        d = json.loads((out / "fly.json").read_text())
+        assert d["end_reason"] == "switch", stdout + stderr
+        _assert_handed_back(f, t_exit, alt0)
+    finally:
+        f.pilot.engage_us = None
+
+
+@pytest.mark.parametrize("stale, reason", [("0.2", "stale_stream"), ("3", "heartbeat_lost")])
+def test_vehicle_silent_hands_back(arducopter_hover, stale, reason):
+    """The vehicle freezes (SIGSTOP on the SITL process) 2 s into control, for 4 s. Its
+    streams go stale after 0.2 s (the default --stale), before its heartbeat counts as lost
+    (1 s past the next 1 Hz beat); with --stale 3 the heartbeat watchdog ends the session.
+    Either way the session keeps releasing until the vehicle is heard again, so when the
+    SITL runs again our release reaches it at once (a release sent into the frozen TCP link
+    and then closed is dropped by SITL: the vehicle would fly our last sticks for
+    RC_OVERRIDE_TIME), before the command exits."""
+    f = arducopter_hover
+    alt0 = _hovering(f)
+    d, code, out, t_exit = _fly(f, reason, "--engage-now", "--trajectory", "circle", "--duration", "30",
+                                "--stale", stale, signal_after_s=2.0, pause_sitl_s=4.0)
+    assert d["end_reason"] == reason, out
+    assert "until the vehicle was heard" in d["end_detail"], d["end_detail"]
+    _assert_handed_back(f, t_exit, alt0, frozen_s=4.0)
+
+
+def test_takeoff_refused_then_takeoff_and_land(arducopter_ground):
+    """``--takeoff`` on the ground: first with a battery below BATT_ARM_VOLT (the autopilot's
+    PreArm reason is quoted, the vehicle stays disarmed), then flown: GUIDED takeoff to 3 m,
+    wait for the pilot's throttle at mid, ALT_HOLD, engage, LAND, disarmed."""
+    f = arducopter_ground
+    f.pilot.set_param("BATT_ARM_VOLT", 20.0)  # SITL's battery is 12.6 V
+    d, code, out, _ = _fly(f, "refused", "--takeoff", "3", "--land", "--engage-now", "--duration", "3")
+    assert code == 2 and d["end_reason"] == "preflight_failed", out
+    print("refusal:", d["end_detail"])
+    assert "refused to arm" in d["end_detail"] and ("PreArm:" in d["end_detail"] or "Arm:" in d["end_detail"])
+    assert "refused to arm" in out and not f.pilot.now()["armed"]
+
+    f.pilot.set_param("BATT_ARM_VOLT", 0.0)
+    out_dir = f.log_dir / "takeoff"
+    out_dir.mkdir(exist_ok=True)
+    p = subprocess.Popen(fly_cmd(f.ctl_url, "--takeoff", "3", "--land", "--engage-now", "--trajectory", "hover",
+                                 "--duration", "4", "--log-dir", str(out_dir / "log"),
+                                 "--json", str(out_dir / "fly.json")),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fly_env())
+    try:
+        # the pilot's hand: idle throttle to arm, then mid once it climbs (ALT_HOLD holds there)
+        f.pilot.wait(lambda s: s["armed"] and s["alt_m"] > 1.0, 40.0, "armed and climbing")
+        f.pilot.throttle_us = 1500
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    d = json.loads((out_dir / "fly.json").read_text())
+    print(stdout)
+    assert p.returncode == 0 and d["end_reason"] == "duration", stdout + stderr
+    to, ld = d["preflight"]["takeoff"], d["landing"]
+    print("takeoff", to, "landing", ld)
+    assert abs(to["held_at_m"] - 3.0) < 0.3 and ld["disarmed"]
+    modes = [m for _, m, _ in f.pilot.seen.hb]
+    seq = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
+    assert seq[-3:] == [4, 2, 9], seq  # GUIDED -> ALT_HOLD -> LAND
+    s = f.pilot.now()
+    assert not s["armed"] and s["alt_m"] < 0.5, s

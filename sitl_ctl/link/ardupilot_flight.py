@@ -37,6 +37,8 @@ __all__ = [
     "set_mode",
     "arm",
     "takeoff",
+    "throttle_hold_band_us",
+    "wait_throttle_centred",
     "land",
 ]
 
@@ -210,6 +212,33 @@ async def takeoff(link: Link, altitude_m: float, *, ready_timeout_s: float = 60.
     return {"altitude_m": float(altitude_m), "held_at_m": round(st["alt"], 3), "ready": ready.ready,
             "ready_wait_s": round(ready.waited_s, 2), "arm_texts": texts,
             "takeoff_s": round(time.monotonic() - t0, 2)}
+
+
+def throttle_hold_band_us(rc_min_us: float, rc_max_us: float, thr_dz: float) -> tuple[float, float]:
+    """The throttle PWMs at which ALT_HOLD holds its altitude: ArduCopter's climb rate is
+    zero within THR_DZ (in the 0..1000 control range) of the stick's mid
+    (get_pilot_desired_climb_rate_ms); mid is the middle of RC3_MIN..RC3_MAX, and the 0..1000
+    range spans that width (less RC3_DZ at the bottom, ignored here: the band is narrower)."""
+    mid = 0.5 * (rc_min_us + rc_max_us)
+    half = thr_dz * (rc_max_us - rc_min_us) / 1000.0 * 0.9  # 10 % inside the dead band
+    return mid - half, mid + half
+
+
+async def wait_throttle_centred(link: Link, band_us: tuple[float, float], timeout_s: float,
+                                channel: int = 3) -> tuple[bool, int | None]:
+    """Until the pilot's throttle (RC_CHANNELS) is inside ``band_us``: (inside, last PWM
+    seen, None if no RC_CHANNELS came)."""
+    await request_streams(link, {"RC_CHANNELS": 5.0})
+    seen = {"pwm": None}
+
+    def pred(m):
+        if m.get_type() != "RC_CHANNELS" or not _from_vehicle(link, m):
+            return False
+        seen["pwm"] = int(getattr(m, f"chan{channel}_raw"))
+        return band_us[0] <= seen["pwm"] <= band_us[1]
+
+    ok = await link.wait_for_async(pred, timeout_s) is not None
+    return ok, seen["pwm"]
 
 
 async def land(link: Link, timeout_s: float = 60.0, abort: Callable[[], bool] | None = None) -> dict:

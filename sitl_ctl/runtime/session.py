@@ -100,6 +100,7 @@ class SessionOptions:
     max_error_m: float = 5.0
     gps_stale_s: float = 1.0  # ecf: the estimate's GPS fix older than this (5 missed 5 Hz fixes) disengages
     release_s: float = 0.5
+    silent_release_s: float = 5.0  # vehicle gone silent: keep releasing until it is heard again
     stream_check_s: float = 1.0
     require_gps: bool = True
     set_mode: bool = False  # ask the vehicle for the output's flight mode (SITL / embedded)
@@ -419,7 +420,7 @@ class Session:
         if self.mode is OutputMode.RATES:
             check_rates_allowed(info.autopilot, params)
         if self.opts.takeoff_m is not None:  # after the checks above: never take off to refuse
-            await self._takeoff()
+            await self._takeoff(params)
             info = link.vehicle
         # flight mode
         allowed = _ARDUCOPTER_MODES[self.mode] if info.is_ardupilot else None
@@ -472,14 +473,31 @@ class Session:
         if self.opts.status is not None:
             self.opts.status(text)
 
-    async def _takeoff(self) -> None:
-        from sitl_ctl.link.ardupilot_flight import TakeoffError, takeoff
+    async def _takeoff(self, params: dict) -> None:
+        """GUIDED takeoff; for ALT_HOLD also wait for the pilot's throttle in its hold band:
+        ArduCopter arms only at idle throttle, and ALT_HOLD entered with the stick there
+        descends (the vehicle waits in GUIDED, holding its position, meanwhile)."""
+        from sitl_ctl.link import ardupilot_flight as af
+        from sitl_ctl.link.params import ParamClient
 
         try:
-            self.preflight["takeoff"] = await takeoff(self.link, self.opts.takeoff_m,
-                                                      ready_timeout_s=self.opts.ready_timeout_s, say=self._say)
-        except TakeoffError as exc:
+            self.preflight["takeoff"] = await af.takeoff(self.link, self.opts.takeoff_m,
+                                                         ready_timeout_s=self.opts.ready_timeout_s, say=self._say)
+        except af.TakeoffError as exc:
             raise PreflightError(str(exc)) from None
+        if _PREFERRED_MODE[self.mode] != 2:
+            return
+        ch = int(params.get("RCMAP_THROTTLE", 3))
+        thr_dz = await ParamClient(self.link).read_async("THR_DZ", 0.3, 2)
+        band = af.throttle_hold_band_us(params.get(f"RC{ch}_MIN", 1000.0), params.get(f"RC{ch}_MAX", 2000.0),
+                                        100.0 if thr_dz is None else thr_dz)
+        self._say(f"takeoff: holding in GUIDED; centre the throttle (RC{ch} {band[0]:.0f}..{band[1]:.0f} us) "
+                  f"to go on in ALT_HOLD")
+        ok, pwm = await af.wait_throttle_centred(self.link, band, self.opts.engage_timeout_s, ch)
+        if not ok:
+            raise PreflightError(f"the pilot's throttle (RC{ch}) reads {pwm} us, outside ALT_HOLD's hold band "
+                                 f"{band[0]:.0f}..{band[1]:.0f} us: ALT_HOLD would climb or sink; the vehicle "
+                                 f"stays in GUIDED")
 
     async def _land(self) -> dict:
         """LAND and wait for the disarm; a second SIGINT/SIGTERM ends the wait (not the landing)."""
@@ -729,10 +747,33 @@ class Session:
                     self._ingest()
                     self._send(rel)
                     self.releases_sent += 1
+                if self.end_reason in (EndReason.HEARTBEAT_LOST, EndReason.STALE_STREAM):
+                    await self._release_until_heard(rel)
             if self._servo_restore:  # hand the motors back to the autopilot's mixer
                 await self._set_params(self._servo_restore)
         except Exception as exc:  # a dead link: nothing more can be sent
             self.detail += f" (release interrupted: {type(exc).__name__}: {exc})"
+
+    async def _release_until_heard(self, rel) -> None:
+        """The vehicle went silent, so the release may not have reached it: it sits in a
+        buffer (a frozen process, a stalled radio) and ArduCopter SITL drops what is buffered
+        on its TCP port when we close first. The vehicle would then fly our last sticks until
+        its RC_OVERRIDE_TIME runs out after it wakes. Keep releasing at 10 Hz until the
+        vehicle is heard again (then 0.5 s more), for at most ``silent_release_s``; a
+        SIGINT/SIGTERM ends this wait."""
+        t0 = time.monotonic()
+        t_end = t0 + self.opts.silent_release_s
+        heard = None
+        while time.monotonic() < t_end and self.signals == 0:
+            await asyncio.sleep(0.1)
+            self._ingest()
+            self._send(rel)
+            self.releases_sent += 1
+            if heard is None and self.newest_rx_s > t0:
+                heard = time.monotonic() - t0
+                t_end = min(t_end, time.monotonic() + 0.5)
+        self.detail += (f" (released again until the vehicle was heard, {heard:.1f} s later)" if heard is not None
+                        else f" (vehicle still silent after {time.monotonic() - t0:.1f} s more of releases)")
 
     def _finish(self) -> SessionResult:
         from sitl_ctl.metrics import tracking_summary
