@@ -260,6 +260,10 @@ def test_ecf_position_comes_from_the_gps_fixes(vehicle, tmp_path):
     (["--connect", "bogus:1"], "unknown scheme"),
     (["--gains", "nonexistent"], "unknown gain preset"),
     (["--controller", "cascade", "--gains", "2step-sampled"], "is for the two-step controller"),
+    (["--takeoff", "3"], "--takeoff/--land"),  # the embedded vehicle starts in the air
+    (["--land"], "--takeoff/--land"),
+    (["--connect", "tcp:127.0.0.1:1", "--takeoff", "0.1"], "--takeoff"),
+    (["--connect", "tcp:127.0.0.1:1", "--takeoff", "nan"], "--takeoff"),
 ])
 def test_bad_input_is_a_clear_error_before_anything_starts(args, says):
     r = CliRunner().invoke(__import__("sitl_ctl.cli", fromlist=["main"]).main, ["fly", *args])

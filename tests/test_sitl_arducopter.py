@@ -135,7 +135,8 @@ def test_circle_is_tracked(arducopter_hover):
     _assert_handed_back(f, t_exit, alt0)
 
 
-@pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "sigint"), (signal.SIGTERM, "sigterm")])
+@pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "sigint"), (signal.SIGTERM, "sigterm")],
+                         ids=["sigint", "sigterm"])
 def test_signal_hands_back(arducopter_hover, sig, reason):
     """Ctrl-C (SIGINT) and SIGTERM to the ``fly`` process, 2 s into control."""
     f = arducopter_hover
