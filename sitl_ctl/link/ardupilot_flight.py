@@ -145,7 +145,7 @@ async def arm(link: Link, timeout_s: float = 3.0) -> tuple[bool, list[str]]:
                 texts.append(t)
         return False
 
-    with link._waiting(collect):  # gathers every arming text read while we wait below
+    with link.watch(collect):  # every arming text read while we wait below
         ack = await link.command_long_async(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0), 1.0, 3)
         if ack.accepted:
             ok = await _wait_heartbeat_where(link, lambda v: v.armed, timeout_s)

@@ -862,6 +862,11 @@ class Link:
             if w in self._waiters:
                 self._waiters.remove(w)
 
+    def watch(self, pred: Callable):
+        """``with link.watch(pred):`` offers every message read during the block to ``pred``
+        (return False to keep watching): e.g. collect the STATUSTEXTs around a command."""
+        return self._waiting(pred)
+
     def wait_for(self, pred: Callable, timeout_s: float):
         """Block until a message satisfying ``pred`` arrives (returned) or timeout (None).
 
