@@ -161,7 +161,7 @@ def start_arducopter(root: Path, workdir: Path, speedup: float = BOOT_SPEEDUP) -
 class Seen:
     rc: list = field(default_factory=list)  # (t_monotonic, chan1..8 raw)
     hb: list = field(default_factory=list)  # (t_monotonic, custom_mode, armed)
-    alt: list = field(default_factory=list)  # (t_monotonic, relative_alt m, north m, east m)
+    alt: list = field(default_factory=list)  # (t_monotonic, GLOBAL_POSITION_INT.relative_alt m)
     texts: list = field(default_factory=list)  # (t_monotonic, STATUSTEXT)
 
 
@@ -208,8 +208,7 @@ class Pilot:
     def start(self) -> "Pilot":
         m = self.mavlink
         with self._lock:
-            for mid, hz in ((m.MAVLINK_MSG_ID_RC_CHANNELS, 10.0), (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0),
-                            (m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10.0)):
+            for mid, hz in ((m.MAVLINK_MSG_ID_RC_CHANNELS, 10.0), (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0)):
                 self.link.set_message_interval(mid, hz)
         self._thread = threading.Thread(target=self._loop, name="sitl-pilot", daemon=True)
         self._thread.start()
@@ -236,7 +235,7 @@ class Pilot:
                     if now >= next_rc and (self.throttle_us is not None or self.engage_us is not None):
                         next_rc = now + 0.1
                         self.link.send(self._override())
-                except Exception:  # a link the SITL dropped: keep recording nothing, do not die
+                except Exception:  # the SITL is gone or frozen: the test will say so
                     pass
             time.sleep(0.02)
 
@@ -249,11 +248,10 @@ class Pilot:
             if mtype == "RC_CHANNELS":
                 self.seen.rc.append((t, tuple(getattr(m, f"chan{i}_raw") for i in range(1, 9))))
             elif mtype == "HEARTBEAT" and m.get_srcComponent() == self.link.target_component:
-                self.seen.hb.append((t, int(m.custom_mode), bool(m.base_mode & self.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)))
+                armed = bool(m.base_mode & self.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.seen.hb.append((t, int(m.custom_mode), armed))
             elif mtype == "GLOBAL_POSITION_INT":
-                self._last_alt = m.relative_alt * 1e-3
-            elif mtype == "LOCAL_POSITION_NED":
-                self.seen.alt.append((t, getattr(self, "_last_alt", float("nan")), float(m.x), float(m.y)))
+                self.seen.alt.append((t, m.relative_alt * 1e-3))
             elif mtype == "STATUSTEXT":
                 txt = m.text.decode("ascii", "replace") if isinstance(m.text, bytes) else m.text
                 self.seen.texts.append((t, txt.rstrip("\x00")))
