@@ -124,14 +124,16 @@ def test_hover_holds_position_and_hands_back(arducopter_hover):
     _assert_handed_back(f, t_exit, alt0)
 
 
-def test_circle_is_tracked(arducopter_hover):
-    """The default circle (R 1 m, 0.5 rad/s, spin-up first): one lap and a bit."""
+@pytest.mark.parametrize("trajectory", ["circle", "figure8"])
+def test_trajectory_is_tracked(arducopter_hover, trajectory):
+    """The default circle (R 1 m) and figure-8 (1 m x 0.5 m), 0.5 rad/s after a 2 s spin-up:
+    one lap and a bit."""
     f = arducopter_hover
     alt0 = _hovering(f)
-    d, code, out, t_exit = _fly(f, "circle", "--engage-now", "--trajectory", "circle", "--duration", "15")
+    d, code, out, t_exit = _fly(f, trajectory, "--engage-now", "--trajectory", trajectory, "--duration", "15")
     assert code == 0 and d["end_reason"] == "duration", out
-    print("circle rmse", d["rmse_position_m"], "max", d["max_position_error_m"], "tilt", d["max_tilt_deg"])
-    assert d["rmse_position_m"] < 0.15 and d["max_position_error_m"] < 0.4 and not d["diverged"]
+    print(trajectory, "rmse", d["rmse_position_m"], "max", d["max_position_error_m"], "tilt", d["max_tilt_deg"])
+    assert d["rmse_position_m"] < 0.1 and d["max_position_error_m"] < 0.3 and not d["diverged"]
     _assert_handed_back(f, t_exit, alt0)
 
 
