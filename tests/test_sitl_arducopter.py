@@ -210,10 +210,16 @@ def test_vehicle_silent_hands_back(arducopter_hover, stale, reason):
     _assert_handed_back(f, t_exit, alt0, frozen_s=4.0)
 
 
-def test_takeoff_refused_then_takeoff_and_land(arducopter_ground):
-    """``--takeoff`` on the ground: first with a battery below BATT_ARM_VOLT (the autopilot's
-    PreArm reason is quoted, the vehicle stays disarmed), then flown: GUIDED takeoff to 3 m,
-    wait for the pilot's throttle at mid, ALT_HOLD, engage, LAND, disarmed."""
+def _modes_seen(pilot, since=0.0):
+    modes = [m for t, m, _ in pilot.seen.hb if t >= since]
+    return [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
+
+
+def test_takeoff_refused_interrupted_flown_and_landed(arducopter_ground):
+    """``--takeoff`` on the ground, three times: with a battery below BATT_ARM_VOLT (the
+    autopilot's reason is quoted, the vehicle stays disarmed); Ctrl-C while it waits in
+    GUIDED for the pilot's throttle (``--land`` lands it); and flown: GUIDED takeoff to 3 m,
+    the throttle centred, ALT_HOLD, engage, LAND, disarmed."""
     f = arducopter_ground
     f.pilot.set_param("BATT_ARM_VOLT", 20.0)  # SITL's battery is 12.6 V
     d, code, out, _ = _fly(f, "refused", "--takeoff", "3", "--land", "--engage-now", "--duration", "3")
@@ -223,6 +229,28 @@ def test_takeoff_refused_then_takeoff_and_land(arducopter_ground):
     assert "refused to arm" in out and not f.pilot.now()["armed"]
 
     f.pilot.set_param("BATT_ARM_VOLT", 0.0)
+    t0 = time.monotonic()
+    out_dir = f.log_dir / "interrupted"
+    out_dir.mkdir(exist_ok=True)
+    p = subprocess.Popen(fly_cmd(f.ctl_url, "--takeoff", "3", "--land", "--engage-now", "--duration", "3",
+                                 "--log-dir", str(out_dir / "log"), "--json", str(out_dir / "fly.json")),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fly_env())
+    try:
+        f.pilot.wait(lambda s: s["armed"] and s["alt_m"] > 2.7, 40.0, "armed at 3 m")
+        time.sleep(1.0)  # waiting in GUIDED for the throttle (the radio's is at idle)
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=40)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    d = json.loads((out_dir / "fly.json").read_text())
+    print("interrupted:", d["end_reason"], d["end_detail"], d["landing"])
+    assert d["end_reason"] == "sigint" and d["ticks"] == 0 and d["landing"]["disarmed"], stdout + stderr
+    assert _modes_seen(f.pilot, t0)[-2:] == [4, 9], _modes_seen(f.pilot, t0)  # GUIDED -> LAND
+    f.pilot.wait(lambda s: not s["armed"] and s["alt_m"] < 0.5, 5.0, "on the ground, disarmed")
+
+    t0 = time.monotonic()
     out_dir = f.log_dir / "takeoff"
     out_dir.mkdir(exist_ok=True)
     p = subprocess.Popen(fly_cmd(f.ctl_url, "--takeoff", "3", "--land", "--engage-now", "--trajectory", "hover",
@@ -244,8 +272,7 @@ def test_takeoff_refused_then_takeoff_and_land(arducopter_ground):
     to, ld = d["preflight"]["takeoff"], d["landing"]
     print("takeoff", to, "landing", ld)
     assert abs(to["held_at_m"] - 3.0) < 0.3 and ld["disarmed"]
-    modes = [m for _, m, _ in f.pilot.seen.hb]
-    seq = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
+    seq = _modes_seen(f.pilot, t0)
     assert seq[-3:] == [4, 2, 9], seq  # GUIDED -> ALT_HOLD -> LAND
-    s = f.pilot.now()
-    assert not s["armed"] and s["alt_m"] < 0.5, s
+    # this link's HEARTBEAT may come up to a second after the one fly saw the disarm on
+    f.pilot.wait(lambda s: not s["armed"] and s["alt_m"] < 0.5, 3.0, "on the ground, disarmed")

@@ -86,12 +86,24 @@ def _from_vehicle(link: Link, m) -> bool:
     return link.target_system == 0 or m.get_srcSystem() == link.target_system
 
 
+def _never() -> bool:
+    return False
+
+
+async def _wait(link: Link, pred: Callable, timeout_s: float, abort: Callable[[], bool]):
+    """``link.wait_for_async`` that ``abort()`` ends early (checked on every message)."""
+    m = await link.wait_for_async(lambda m: abort() or pred(m), timeout_s)
+    if abort():
+        raise TakeoffError("takeoff interrupted")
+    return m
+
+
 async def request_streams(link: Link, streams: dict[str, float]) -> None:
     for name, hz in streams.items():
         await link.set_message_interval_async(getattr(mavlink, f"MAVLINK_MSG_ID_{name}"), hz, 1.0, 3)
 
 
-async def wait_ready(link: Link, timeout_s: float) -> Readiness:
+async def wait_ready(link: Link, timeout_s: float, abort: Callable[[], bool] = _never) -> Readiness:
     """Wait until the EKF has an absolute position and the GPS a 3D fix (or ``timeout_s``)."""
     await request_streams(link, {k: _WATCH_STREAMS[k] for k in ("EKF_STATUS_REPORT", "GPS_RAW_INT")})
     seen = {"ekf": None, "fix": None}
@@ -109,7 +121,7 @@ async def wait_ready(link: Link, timeout_s: float) -> Readiness:
         return seen["ekf"] is not None and ekf_position_ok(seen["ekf"]) and (seen["fix"] or 0) >= 3
 
     t0 = time.monotonic()
-    ok = await link.wait_for_async(pred, timeout_s) is not None
+    ok = await _wait(link, pred, timeout_s, abort) is not None
     return Readiness(ok, seen["ekf"], seen["fix"], time.monotonic() - t0)
 
 
@@ -158,10 +170,11 @@ async def arm(link: Link, timeout_s: float = 3.0) -> tuple[bool, list[str]]:
 
 async def takeoff(link: Link, altitude_m: float, *, ready_timeout_s: float = 60.0,
                   climb_timeout_s: float | None = None, hold_s: float = 1.0,
-                  say: Callable[[str], None] | None = None) -> dict:
+                  say: Callable[[str], None] | None = None, abort: Callable[[], bool] = _never) -> dict:
     """Arm in GUIDED and climb to ``altitude_m`` above home with ArduCopter's own takeoff;
     return once the altitude has held (within max(0.3 m, 5 %), |climb rate| < 0.3 m/s) for
-    ``hold_s``. Raises TakeoffError, with the autopilot's reasons, when it cannot."""
+    ``hold_s``. Raises TakeoffError, with the autopilot's reasons, when it cannot, and when
+    ``abort()`` turns true during a wait (the vehicle is then wherever the takeoff got it)."""
     if not (math.isfinite(altitude_m) and altitude_m > 0):
         raise ValueError(f"takeoff altitude must be > 0 m, got {altitude_m}")
     say = say or (lambda s: None)
@@ -173,7 +186,7 @@ async def takeoff(link: Link, altitude_m: float, *, ready_timeout_s: float = 60.
                            f"from the ground, disarmed")
     t0 = time.monotonic()
     say(f"takeoff: waiting for the EKF position and a 3D fix (up to {ready_timeout_s:g} s)")
-    ready = await wait_ready(link, ready_timeout_s)
+    ready = await wait_ready(link, ready_timeout_s, abort)
     if not ready.ready:  # try anyway: the arming refusal says why in the autopilot's words
         say(f"takeoff: not ready after {ready.waited_s:.0f} s ({ready.describe()}); trying to arm")
     if not await set_mode(link, "GUIDED"):
@@ -204,7 +217,7 @@ async def takeoff(link: Link, altitude_m: float, *, ready_timeout_s: float = 60.
         st["since"] = None
         return False
 
-    if await link.wait_for_async(holding, climb_timeout_s) is None:
+    if await _wait(link, holding, climb_timeout_s, abort) is None:
         raise TakeoffError(f"takeoff: not holding {altitude_m:g} m after {climb_timeout_s:g} s "
                            f"(at {st['alt']:.2f} m); the vehicle is in {link.vehicle.mode_name}")
     if link.vehicle.custom_mode != COPTER_MODE_NUMBERS["GUIDED"] or not link.vehicle.armed:
@@ -225,7 +238,7 @@ def throttle_hold_band_us(rc_min_us: float, rc_max_us: float, thr_dz: float) -> 
 
 
 async def wait_throttle_centred(link: Link, band_us: tuple[float, float], timeout_s: float,
-                                channel: int = 3) -> tuple[bool, int | None]:
+                                channel: int = 3, abort: Callable[[], bool] = _never) -> tuple[bool, int | None]:
     """Until the pilot's throttle (RC_CHANNELS) is inside ``band_us``: (inside, last PWM
     seen, None if no RC_CHANNELS came)."""
     await request_streams(link, {"RC_CHANNELS": 5.0})
@@ -237,7 +250,7 @@ async def wait_throttle_centred(link: Link, band_us: tuple[float, float], timeou
         seen["pwm"] = int(getattr(m, f"chan{channel}_raw"))
         return band_us[0] <= seen["pwm"] <= band_us[1]
 
-    ok = await link.wait_for_async(pred, timeout_s) is not None
+    ok = await _wait(link, pred, timeout_s, abort) is not None
     return ok, seen["pwm"]
 
 

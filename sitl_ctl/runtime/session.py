@@ -480,8 +480,11 @@ class Session:
         from sitl_ctl.link import ardupilot_flight as af
         from sitl_ctl.link.params import ParamClient
 
+        def ended() -> bool:  # Ctrl-C / SIGTERM while waiting
+            return self.end_reason is not None
+
         try:
-            self.preflight["takeoff"] = await af.takeoff(self.link, self.opts.takeoff_m,
+            self.preflight["takeoff"] = await af.takeoff(self.link, self.opts.takeoff_m, abort=ended,
                                                          ready_timeout_s=self.opts.ready_timeout_s, say=self._say)
         except af.TakeoffError as exc:
             raise PreflightError(str(exc)) from None
@@ -493,7 +496,10 @@ class Session:
                                         100.0 if thr_dz is None else thr_dz)
         self._say(f"takeoff: holding in GUIDED; centre the throttle (RC{ch} {band[0]:.0f}..{band[1]:.0f} us) "
                   f"to go on in ALT_HOLD")
-        ok, pwm = await af.wait_throttle_centred(self.link, band, self.opts.engage_timeout_s, ch)
+        try:
+            ok, pwm = await af.wait_throttle_centred(self.link, band, self.opts.engage_timeout_s, ch, ended)
+        except af.TakeoffError as exc:
+            raise PreflightError(str(exc)) from None
         if not ok:
             raise PreflightError(f"the pilot's throttle (RC{ch}) reads {pwm} us, outside ALT_HOLD's hold band "
                                  f"{band[0]:.0f}..{band[1]:.0f} us: ALT_HOLD would climb or sink; the vehicle "
