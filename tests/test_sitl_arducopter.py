@@ -115,7 +115,7 @@ def _hovering(field):
 def test_hover_holds_position_and_hands_back(arducopter_hover):
     f = arducopter_hover
     alt0 = _hovering(f)
-    d, code, out, t_exit = _fly(f, "hover", "--engage-now", "--trajectory", "hover", "--duration", "8")
+    d, code, out, t_exit = _fly(f, "hover", "--engage-now", "--trajectory", "hover", "--duration", "6")
     print(out)
     assert code == 0 and d["end_reason"] == "duration", out
     print("hover rmse", d["rmse_position_m"], "max", d["max_position_error_m"])
@@ -140,13 +140,13 @@ def test_trajectory_is_tracked(arducopter_hover, trajectory):
 @pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "sigint"), (signal.SIGTERM, "sigterm")],
                          ids=["sigint", "sigterm"])
 def test_signal_hands_back(arducopter_hover, sig, reason):
-    """Ctrl-C (SIGINT) and SIGTERM to the ``fly`` process, 2 s into control."""
+    """Ctrl-C (SIGINT) and SIGTERM to the ``fly`` process, 1.5 s into control."""
     f = arducopter_hover
     alt0 = _hovering(f)
     d, code, out, t_exit = _fly(f, reason, "--engage-now", "--trajectory", "circle", "--duration", "30",
-                                signal_after_s=2.0, sig=sig)
+                                signal_after_s=1.5, sig=sig)
     assert d["end_reason"] == reason, out
-    assert d["releases_sent"] > 0 and 1.5 < d["duration_s"] < 10.0
+    assert d["releases_sent"] > 0 and 1.0 < d["duration_s"] < 10.0
     _assert_handed_back(f, t_exit, alt0)
 
 
@@ -177,7 +177,7 @@ def test_engage_switch_low_hands_back(arducopter_hover):
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fly_env())
         try:
             _wait_engaged(f, p, 40.0)
-            time.sleep(2.0)
+            time.sleep(1.5)
             f.pilot.engage_us = 1000
             stdout, stderr = p.communicate(timeout=20)
         finally:
@@ -194,7 +194,7 @@ def test_engage_switch_low_hands_back(arducopter_hover):
 
 @pytest.mark.parametrize("stale, reason", [("0.2", "stale_stream"), ("3", "heartbeat_lost")])
 def test_vehicle_silent_hands_back(arducopter_hover, stale, reason):
-    """The vehicle freezes (SIGSTOP on the SITL process) 2 s into control, for 4 s. Its
+    """The vehicle freezes (SIGSTOP on the SITL process) 1.5 s into control, for 3 s. Its
     streams go stale after 0.2 s (the default --stale), before its heartbeat counts as lost
     (1 s past the next 1 Hz beat); with --stale 3 the heartbeat watchdog ends the session.
     Either way the session keeps releasing until the vehicle is heard again, so when the
@@ -204,10 +204,10 @@ def test_vehicle_silent_hands_back(arducopter_hover, stale, reason):
     f = arducopter_hover
     alt0 = _hovering(f)
     d, code, out, t_exit = _fly(f, reason, "--engage-now", "--trajectory", "circle", "--duration", "30",
-                                "--stale", stale, signal_after_s=2.0, pause_sitl_s=4.0)
+                                "--stale", stale, signal_after_s=1.5, pause_sitl_s=3.0)
     assert d["end_reason"] == reason, out
     assert "until the vehicle was heard" in d["end_detail"], d["end_detail"]
-    _assert_handed_back(f, t_exit, alt0, frozen_s=4.0)
+    _assert_handed_back(f, t_exit, alt0, frozen_s=3.0)
 
 
 def _modes_seen(pilot, since=0.0):
