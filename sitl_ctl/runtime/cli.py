@@ -189,7 +189,8 @@ def _set_guid_options(url: str) -> None:
 @click.option("--takeoff", "takeoff_m", type=float, default=None, metavar="ALT",
               help="ArduCopter on the ground: wait for the EKF and a 3D fix, arm in GUIDED, take off to ALT m "
                    "above home with the autopilot's own takeoff, then switch to the output's mode and engage. "
-                   "Refuses, quoting the autopilot's PreArm text, when the vehicle will not arm.")
+                   "Refuses, quoting the autopilot's own Arm:/PreArm: text, when the vehicle will not arm. "
+                   "angles: waits in GUIDED until the throttle is centred (ALT_HOLD holds there).")
 @click.option("--land", is_flag=True,
               help="At the end (whatever ends the session, after the release): LAND and wait for the disarm.")
 @click.option("--i-confirm-props-off", "props_off", is_flag=True,
