@@ -1,4 +1,4 @@
-"""``sitl-ctl bench``: how fast is this program on this machine, against the goals of issue 6.
+"""``sitl-ctl bench``: how fast is this program on this machine, against its speed goals.
 
 One run measures, in order:
 
@@ -13,6 +13,8 @@ One run measures, in order:
 * ``replay``       ``sitl-ctl replay``'s throughput on a synthetic 10-minute tlog (written to
   a temp dir) in messages/s and × real time, beside pymavlink's own raw parse rate of the
   same file, and their ratio;
+* ``attitude``     accuracy, not speed: the ECF's roll/pitch/yaw RMS against SIMSTATE on the
+  recorded ArduCopter SITL flight of a source checkout (``replay.accuracy``), EKF3 beside;
 * ``loop``         the runtime loop's achieved rate and jitter at 200 and 400 Hz against
   the embedded vehicle (``sitl_ctl.runtime.bench_loop``), 60 s each (``--quick``: 3 s).
 
@@ -35,7 +37,7 @@ from typing import Any, Callable
 import click
 import numpy as np
 
-# Goals of issue 6: (section, key, comparison, value, unit/label).
+# Goals: (section, key, comparison, value, unit/label).
 GOALS = {
     "two-step": ("<", 100.0, "µs median"),
     "four-step": ("<", 150.0, "µs median"),
@@ -46,7 +48,19 @@ GOALS = {
     "loop_rate": (">=", 399.0, "Hz at 400 Hz"),
     "loop_jitter": ("<", 0.5, "ms p99 jitter"),
     "loop_overruns": ("==", 0, "overruns"),
+    "attitude_tilt": ("<=", 0.5, "° RMS, worse of roll/pitch"),
+    "attitude_yaw": ("<=", 3.0, "° RMS"),
 }
+SITL_LOG = Path(__file__).resolve().parents[1] / "tests" / "data" / "arducopter_sitl_flight.tlog"
+
+
+def bench_attitude() -> dict[str, Any]:
+    from sitl_ctl.replay.accuracy import estimator_accuracy
+
+    if not SITL_LOG.exists():
+        raise FileNotFoundError(f"{SITL_LOG} (test data of a source checkout)")
+    r = estimator_accuracy(SITL_LOG)
+    return {"ours": r["ours"], "ekf3": r["ekf3"], "duration_s": r["duration_s"]}
 
 
 def _stats_us(samples_ns: np.ndarray) -> dict[str, float]:
@@ -180,7 +194,7 @@ def bench_estimators(n: int) -> dict[str, Any]:
 
 def _period_frames(seconds: float, rate_hz: float) -> list[bytes]:
     """MAVLink bytes arriving in each control period of an autopilot stream (synthetic)."""
-    from sitl_ctl.replay.cli import synthetic_tlog
+    from sitl_ctl.replay.engine import synthetic_tlog
     from sitl_ctl.replay.tlog import TlogReader
 
     with tempfile.TemporaryDirectory(prefix="sitl_ctl_tick_") as tmp:
@@ -268,7 +282,7 @@ def bench_replay(minutes: float, workdir: Path) -> dict[str, Any]:
     attitude 2 x 100 Hz, position 50 Hz, RC, GPS, heartbeat), ticking the default pipeline
     (two-step, angles) at 100 Hz; beside it pymavlink's raw parse of the same file, and our
     reader alone (the part of the replay that is parsing)."""
-    from sitl_ctl.replay.cli import consumed_types, replay_file, synthetic_tlog
+    from sitl_ctl.replay.engine import consumed_types, replay_file, synthetic_tlog
     from sitl_ctl.replay.tlog import TlogReader, pymavlink_parse_rate
 
     path = workdir / "bench_synthetic.tlog"
@@ -325,6 +339,7 @@ def run_bench(quick: bool = False, loop_seconds: float | None = None, echo: Call
             ("tick", lambda: bench_tick(n_ctl)),
             ("sim", lambda: bench_sim(sim_s, 0.1 if quick else 1.0)),
             ("replay", lambda: bench_replay(replay_min, Path(tmp))),
+            ("attitude", bench_attitude),
             ("loop", lambda: bench_loops(loop_s)),
         ]
         for name, fn in steps:
@@ -357,13 +372,16 @@ def check_goals(r: dict) -> dict[str, dict]:
         "loop_rate": _get(r, "loop", "400", "rate_hz_achieved"),
         "loop_jitter": _get(r, "loop", "400", "jitter_p99_ms"),
         "loop_overruns": _get(r, "loop", "400", "overruns"),
+        "attitude_tilt": max(_get(r, "attitude", "ours", "roll_rms_deg") or math.nan,
+                             _get(r, "attitude", "ours", "pitch_rms_deg") or math.nan),
+        "attitude_yaw": _get(r, "attitude", "ours", "yaw_rms_deg"),
     }
     out = {}
     for key, (op, target, label) in GOALS.items():
         v = measured[key]
         met = None
         if isinstance(v, (int, float)) and math.isfinite(v):
-            met = {"<": v < target, ">=": v >= target, "==": v == target}[op]
+            met = {"<": v < target, "<=": v <= target, ">=": v >= target, "==": v == target}[op]
         out[key] = {"value": v, "goal": f"{op} {target:g} {label}", "met": met}
     return out
 
@@ -449,6 +467,16 @@ def format_table(r: dict) -> str:
         row("  our tlog reader alone, same file", f"{_fmt(rp.get('reader_only_msgs_per_s'), 0)} msg/s")
         row("  share of replay time in the pipeline", f"{100 * (rp.get('pipeline_share_of_wall') or 0):.0f} %")
         row("replay / pymavlink", f"{_fmt(rp.get('ratio_to_pymavlink'), 2)}", "replay_ratio")
+    at = r.get("attitude", {})
+    if na(at) or not at:
+        row("ECF attitude vs SIMSTATE, ArduCopter SITL log", "—", "attitude_tilt", "  " + (na(at) or "not run"))
+    else:
+        o, e = at["ours"], at["ekf3"]
+        row("ECF vs SIMSTATE, SITL log: roll / pitch RMS", f"{o['roll_rms_deg']:.2f} / {o['pitch_rms_deg']:.2f} °",
+            "attitude_tilt")
+        row("ECF vs SIMSTATE, SITL log: yaw RMS", f"{o['yaw_rms_deg']:.2f} °", "attitude_yaw")
+        row("  EKF3 on the same log: roll / pitch / yaw", f"{e['roll_rms_deg']:.2f} / {e['pitch_rms_deg']:.2f} / "
+            f"{e['yaw_rms_deg']:.2f} °")
     lp = r.get("loop", {})
     for rate in ("200", "400"):
         v = lp.get(rate, {}) if not na(lp) else lp
@@ -470,41 +498,32 @@ def format_table(r: dict) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (str, int, bool)) or x is None:
-        return x
-    return str(x)
-
-
 @click.command("bench")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write every figure measured to this JSON file.")
+              help="Also write every figure measured as JSON to this file ('-': stdout, the table then to stderr).")
 @click.option("--quick", is_flag=True, help="Short runs (seconds, not minutes): rough figures, for a smoke check.")
 @click.option("--loop-seconds", type=click.FloatRange(min=0.5), default=None,
               help="Seconds per loop-rate test (default 60, or 3 with --quick).")
 def bench_cmd(json_path: Path | None, quick: bool, loop_seconds: float | None) -> None:
-    """Measure this machine against the goals of issue 6 and print a table.
+    """Measure this machine against the speed goals and print a table.
 
     Controller step (each controller), estimator update (and ahrs's, if installed), the
     whole tick, the offline simulator (100 Hz control / 1 kHz physics), replay throughput
     beside pymavlink's raw parse rate on a synthetic 10-minute tlog, and the runtime loop at
     200 and 400 Hz against the embedded vehicle (60 s each). Takes about 3 minutes; --quick
     about half a minute. Pieces that cannot be imported are listed as "not available".
+
+    Examples:
+
+    \b
+      sitl-ctl bench --quick
+      sitl-ctl bench --json bench.json
     """
-    click.echo("sitl-ctl bench" + (" --quick" if quick else "") + ": measuring (the machine should be otherwise idle) ...")
-    result = run_bench(quick=quick, loop_seconds=loop_seconds, echo=click.echo)
-    click.echo(format_table(result))
-    if json_path is not None:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(_jsonable(result), indent=2))
-        click.echo(f"wrote {json_path}")
+    from sitl_ctl.outpaths import Report, check_file, jsonable
+
+    check_file(json_path, "--json")
+    out = Report(json_path)
+    out.echo("sitl-ctl bench" + (" --quick" if quick else "") + ": measuring (the machine should be otherwise idle) ...")
+    result = run_bench(quick=quick, loop_seconds=loop_seconds, echo=out.echo)
+    out.echo(format_table(result))
+    out.write_json(json.dumps(jsonable(result), indent=2))

@@ -1,4 +1,4 @@
-"""``sitl-ctl compare``: every controller on the same flights, like for like (issue 3, item 12).
+"""``sitl-ctl compare``: every controller on the same flights, like for like.
 
 The four controllers (four-step, two-step, cascade, se3), each with its default preset and
 options, fly three tasks under three conditions through the offline closed loop
@@ -46,7 +46,9 @@ from typing import Any, Callable, Mapping, Sequence
 
 import click
 
-CONTROLLERS: tuple[str, ...] = ("four-step", "two-step", "cascade", "se3")
+from sitl_ctl.control.registry import LoopMode, choices, controller_names
+
+CONTROLLERS: tuple[str, ...] = controller_names()
 
 
 class Task(str, Enum):
@@ -342,7 +344,7 @@ def _progress(done: int, total: int, case: Case, r: CaseResult) -> None:
               help="Only these tasks (repeatable; default all three).")
 @click.option("--condition", "conditions", type=click.Choice([c.value for c in Condition]), multiple=True,
               help="Only these conditions (repeatable; default all three).")
-@click.option("--mode", type=click.Choice(["sampled", "continuous"]), default=None,
+@click.option("--mode", type=click.Choice(choices(LoopMode)), default=None,
               help="How the controllers run (default: the simulator's default, sampled).")
 @click.option("--rate", "rate_hz", type=click.FloatRange(min=1.0), default=None,
               help="Control rate in sampled mode (Hz; default: the simulator's).")
@@ -355,7 +357,7 @@ def _progress(done: int, total: int, case: Case, r: CaseResult) -> None:
               help="Steady wind speed (m/s, air moving north) in the wind-5 condition.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random generator.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
-              help="Also write every run's numbers to this JSON file.")
+              help="Also write every run's numbers as JSON to this file ('-': stdout, the table then to stderr).")
 def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], tasks: tuple[str, ...],
                 conditions: tuple[str, ...], mode: str | None, rate_hz: float | None, drag_n_s_m: float,
                 inertia_scale: float, wind_m_s: float, seed: int, json_path: str | None) -> None:
@@ -363,11 +365,21 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
 
     Tasks: hover through gusts, a circle, a figure-8; conditions: nominal, plant inertia three
     times what the controllers are told, a steady 5 m/s wind. Progress goes to stderr, the
-    table to stdout. Example:
+    table to stdout.
+
+    Examples:
 
     \b
       sitl-ctl compare --duration 20 --jobs 2 --json compare.json
+      sitl-ctl compare --duration 5 --task circle --controller two-step --controller cascade
     """
+    from sitl_ctl.outpaths import Report, check_file
+
+    check_file(json_path, "--json")
+    for name, v in (("--duration", duration_s), ("--rate", rate_hz), ("--inertia-scale", inertia_scale),
+                    ("--wind", wind_m_s), ("--drag", drag_n_s_m)):
+        if v is not None and not math.isfinite(v):
+            raise click.BadParameter(f"must be a finite number, got {v}", param_hint=name)
     ctrls = list(controllers) or list(CONTROLLERS)
     tks = [Task(t) for t in tasks] or list(Task)
     conds = [Condition(c) for c in conditions] or list(Condition)
@@ -377,7 +389,8 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
     results = run_cases(cases, jobs=jobs, progress=_progress)
     wall = time.perf_counter() - t0
     table = markdown_table(results, ctrls, tks, conds, inertia_scale, wind_m_s)
-    click.echo(table)
+    out = Report(json_path)
+    out.echo(table)
     errors = [r for r in results if r.error]
     for r in errors:
         click.echo(f"error in {r.controller} / {r.task} / {r.condition}: {r.error}", err=True)
@@ -399,8 +412,6 @@ def compare_cmd(duration_s: float, jobs: int, controllers: tuple[str, ...], task
             "runs": [asdict(r) for r in results],
             "table_markdown": table,
         }
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(doc, indent=2))
-        click.echo(f"wrote {json_path}", err=True)
+        out.write_json(json.dumps(doc, indent=2))
     if errors and len(errors) == len(results):
         raise click.ClickException("every run failed (see the errors above)")

@@ -1,4 +1,4 @@
-"""Thesis chapter 4 reproduced in simulation (issue 3 item 11): what docs/chapter4.md found
+"""Thesis chapter 4 reproduced in simulation: what docs/chapter4.md found
 to hold, asserted on short runs of the same scenarios (tools/reproduce_ch4.py builds every
 SimConfig here, so the tests and the tables fly the same thing).
 
@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 
 from sitl_ctl.sim.closed_loop import simulate
+
+pytestmark = pytest.mark.slow  # chapter 4 reproduced: continuous-time runs of seconds each
 
 _spec = importlib.util.spec_from_file_location("reproduce_ch4",
                                                Path(__file__).resolve().parents[1] / "tools" / "reproduce_ch4.py")

@@ -135,6 +135,7 @@ def initial(rng, perr, ref=circle_ref, att_err=0.01):
     return x0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_V_nonincreasing_thesis_sim_gains(seed):
     """4.3.2 gains, set-point, 5 cm position error, RK4 at 2e-5 s over 0.3 s."""
@@ -181,7 +182,7 @@ def test_a_wrong_adaptive_law_is_caught(law_sign):
 
 
 def test_I_hat_becomes_a_gain_with_the_published_sim_gains():
-    """What the issue reports, measured: I^_x, I^_y settle at many times the true inertia.
+    """Measured: I^_x, I^_y settle at many times the true inertia.
 
     Not a property to be proud of, but a fact the users must know (I^ is an adaptive gain here,
     not an inertia estimate); this pins the number the report quotes.

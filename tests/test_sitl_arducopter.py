@@ -223,7 +223,7 @@ def test_takeoff_refused_interrupted_flown_and_landed(arducopter_ground):
     f = arducopter_ground
     f.pilot.set_param("BATT_ARM_VOLT", 20.0)  # SITL's battery is 12.6 V
     d, code, out, _ = _fly(f, "refused", "--takeoff", "3", "--land", "--engage-now", "--duration", "3")
-    assert code == 2 and d["end_reason"] == "preflight_failed", out
+    assert code == 3 and d["end_reason"] == "preflight_failed", out  # 3: did not start
     print("refusal:", d["end_detail"])
     assert "refused to arm" in d["end_detail"] and ("PreArm:" in d["end_detail"] or "Arm:" in d["end_detail"])
     assert "refused to arm" in out and not f.pilot.now()["armed"]

@@ -225,13 +225,14 @@ def test_pilot_stick_profile_parses_and_refuses_bad_input():
 PUSH = (2.5, 4.5, -300)  # vehicle-time window (s) and pitch offset (us): stick forward
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_fly_sticks_moves_north_by_the_integrated_distance_then_holds(tmp_path):
     from _wall_limit import wall_limit
 
     from sitl_ctl import runlog
     from sitl_ctl.cli import main
-    from sitl_ctl.replay.cli import replay_file
+    from sitl_ctl.replay.engine import replay_file
 
     js = tmp_path / "fly.json"
     with wall_limit(120):

@@ -43,7 +43,7 @@ and omega_a' are backward differences of the controller's own mu_d and omega_a o
 ticks, each through a first-order low-pass at ``deriv_filter_hz`` (one tick late); the shell
 keeps the filters and ``step`` advances them.
 
-Bounds (STYLE.md: bound every adaptive estimate): sigma and nu are the thesis's leakage;
+Bounds (every adaptive estimate is bounded): sigma and nu are the thesis's leakage;
 on top, theta is projected into a band: I_hat_min <= I_hat <= I_hat_max, |rho_hat_k| <=
 rho_hat_max. In ``law`` the projection zeroes a rate that pushes an estimate out of its
 band (the projection operator); ``project`` clips.
@@ -508,9 +508,6 @@ class FourStepController:
 
     def __init__(self, vehicle: VehicleParams, gains: FourStepGains, options: ControllerOptions = ControllerOptions()):
         require(0.0 < options.max_tilt_deg < 89.0, f"max_tilt_deg must be in (0, 89), got {options.max_tilt_deg}")
-        require(options.derivatives in ("exact", "filtered"),
-                f"derivatives must be 'exact' or 'filtered', got {options.derivatives!r}")
-        require(options.yaw_mode in ("thesis", "setpoint"), f"yaw_mode must be 'thesis' or 'setpoint', got {options.yaw_mode!r}")
         self.vehicle, self.gains, self.options = vehicle, gains, options
         self._G = gains.packed()
         self._ca, self._cb = nn.grid_centres(gains.nn_centres)

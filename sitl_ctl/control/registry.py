@@ -1,4 +1,8 @@
-"""Choose a controller by name and gain preset: an Enum and a table, no if/elif chains.
+"""The names a user can choose: controllers (with their gain presets) and trajectories.
+
+Every command's ``--controller`` and ``--trajectory`` choices are built from the Enums here
+(``sitl_ctl.cli_options``), so ``fly``, ``simulate``, ``compare`` and ``replay`` offer the
+same lists. Choosing is an Enum and a table, no if/elif chains.
 
 A preset is a TOML file in ``sitl_ctl/data/gains/`` (or any path) with
 
@@ -29,15 +33,97 @@ class ControllerKind(str, Enum):
     SE3 = "se3"  # baseline: Lee, Leok & McClamroch, CDC 2010
 
 
+DEFAULT_CONTROLLER = ControllerKind.TWO_STEP
+
+
+def controller_names() -> tuple[str, ...]:
+    return tuple(k.value for k in ControllerKind)
+
+
+class TrajectoryKind(str, Enum):
+    """Where the set-point comes from: an analytic reference (control.reference) or the pilot."""
+
+    HOVER = "hover"
+    STEP = "step"
+    CIRCLE = "circle"
+    FIGURE8 = "figure8"
+    WAYPOINTS = "waypoints"
+    STICKS = "sticks"  # the pilot's sticks integrated into the set-point (control.stick_reference)
+
+
+# Other names a user may type for a kind.
+TRAJECTORY_ALIASES: dict[str, TrajectoryKind] = {"pilot": TrajectoryKind.STICKS}
+
+# Kinds that need the pilot's RC sticks, which only a flight (or its replay) has.
+NEEDS_RC: frozenset[TrajectoryKind] = frozenset({TrajectoryKind.STICKS})
+
+
+def trajectory_kind(name: "TrajectoryKind | str") -> TrajectoryKind:
+    """The kind a trajectory name (or alias) stands for; ValueError naming the choices."""
+    if isinstance(name, TrajectoryKind):
+        return name
+    kind = TRAJECTORY_ALIASES.get(name)
+    if kind is not None:
+        return kind
+    try:
+        return TrajectoryKind(name)
+    except ValueError:
+        raise ValueError(f"unknown trajectory {name!r}; choose one of {', '.join(trajectory_names())}") from None
+
+
+def trajectory_names(rc: bool = True) -> tuple[str, ...]:
+    """Every name a user may give (aliases after their kind); ``rc=False`` leaves out the kinds
+    that need the pilot's sticks (an offline simulation has none)."""
+    out = []
+    for kind in TrajectoryKind:
+        if not rc and kind in NEEDS_RC:
+            continue
+        out.append(kind.value)
+        out.extend(a for a, k in TRAJECTORY_ALIASES.items() if k is kind)
+    return tuple(out)
+
+
+class YawMode(str, Enum):
+    THESIS = "thesis"  # q_d3 = 0 (App. C): heading not controlled
+    SETPOINT = "setpoint"  # track ReferenceSample.yaw_rad (an extension)
+
+
+class Derivatives(str, Enum):
+    EXACT = "exact"  # along the model
+    FILTERED = "filtered"  # numerical, for flight data
+
+
+class LoopMode(str, Enum):
+    SAMPLED = "sampled"  # the controller at its rate, zero-order hold (every real flight)
+    CONTINUOUS = "continuous"  # at every integrator stage, adaptive states with the plant (chapter 4)
+
+
+def choices(enum: type[Enum]) -> tuple[str, ...]:
+    """An Enum's values, for a click.Choice."""
+    return tuple(e.value for e in enum)
+
+
 @dataclass(frozen=True, slots=True)
 class ControllerOptions:
-    """Choices that are not gains: how the law is run, not how hard it pushes."""
+    """Choices that are not gains: how the law is run, not how hard it pushes.
+
+    The three named choices are checked here, once, against their Enums (and stored as
+    their plain string values); every controller can rely on them.
+    """
 
     adapt: bool = True  # False freezes every adaptive estimate at its initial value (--no-adapt)
-    yaw_mode: str = "thesis"  # "thesis": q_d3 = 0 (App. C); "setpoint": track ReferenceSample.yaw_rad
+    yaw_mode: str = YawMode.THESIS.value  # YawMode
     max_tilt_deg: float = 45.0  # like ArduPilot's ANGLE_MAX (4500 cdeg default)
-    derivatives: str = "exact"  # "exact": along the model; "filtered": numerical, for flight data
-    mode: str = "sampled"  # "sampled" (ZOH at the control rate) or "continuous" (with the plant)
+    derivatives: str = Derivatives.EXACT.value  # Derivatives
+    mode: str = LoopMode.SAMPLED.value  # LoopMode
+
+    def __post_init__(self) -> None:
+        for name, enum in (("yaw_mode", YawMode), ("derivatives", Derivatives), ("mode", LoopMode)):
+            value = getattr(self, name)
+            try:
+                object.__setattr__(self, name, enum(value).value)
+            except ValueError:
+                raise ParamError(f"{name} must be one of {', '.join(choices(enum))}, got {value!r}") from None
 
 
 # kind -> "module:function" building it; default preset per kind.

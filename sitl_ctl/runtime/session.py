@@ -29,9 +29,12 @@ lost link.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
+import os
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from enum import Enum
@@ -55,6 +58,9 @@ class EndReason(str, Enum):
     SWITCH = "switch"
     SIGINT = "sigint"
     SIGTERM = "sigterm"
+    SIGHUP = "sighup"  # the terminal or SSH session closed
+    STALLED = "stalled"  # our own loop did not run for longer than the stale limit
+    SIGQUIT = "sigquit"
     HEARTBEAT_LOST = "heartbeat_lost"
     STALE_STREAM = "stale_stream"
     NAN = "nan"
@@ -63,6 +69,44 @@ class EndReason(str, Enum):
     PREFLIGHT_FAILED = "preflight_failed"
     LINK_LOST = "link_lost"
     NOT_ENGAGED = "not_engaged"
+
+
+# Exit status of `sitl-ctl fly` by how the session ended: the same event, the same code, on
+# every time base. 2 is click's own for bad command-line input (nothing started).
+EXIT_OK = 0          # ended as asked: the duration flown, or the pilot took over with the switch
+EXIT_NOT_STARTED = 3  # preflight refused, no vehicle, never engaged
+EXIT_FAILSAFE = 4     # a failsafe released control: link, heartbeat, stale data, tracking, NaN, exception
+EXIT_INTERRUPTED = 5  # a signal: Ctrl-C, SIGTERM, SIGHUP, SIGQUIT
+EXIT_CODES: dict[EndReason, int] = {
+    EndReason.DURATION: EXIT_OK, EndReason.SWITCH: EXIT_OK,
+    EndReason.PREFLIGHT_FAILED: EXIT_NOT_STARTED, EndReason.NOT_ENGAGED: EXIT_NOT_STARTED,
+    EndReason.HEARTBEAT_LOST: EXIT_FAILSAFE, EndReason.STALE_STREAM: EXIT_FAILSAFE, EndReason.NAN: EXIT_FAILSAFE,
+    EndReason.EXCEPTION: EXIT_FAILSAFE, EndReason.TRACKING_ERROR: EXIT_FAILSAFE, EndReason.LINK_LOST: EXIT_FAILSAFE,
+    EndReason.STALLED: EXIT_FAILSAFE,
+    EndReason.SIGINT: EXIT_INTERRUPTED, EndReason.SIGTERM: EXIT_INTERRUPTED, EndReason.SIGHUP: EXIT_INTERRUPTED,
+    EndReason.SIGQUIT: EXIT_INTERRUPTED,
+}
+
+# What a session writes into its log directory; a directory holding any of them is a flight.
+LOG_FILES = ("flight.tlog", "controller.npz", "controller.npz.partial", "session.json")
+
+
+def claim_log_dir(path: Path, overwrite: bool = False) -> Path:
+    """Create ``path`` for a new session; refuse one that already holds a flight's logs
+    (no log is ever overwritten silently) unless ``overwrite``."""
+    path = Path(path)
+    held = [n for n in LOG_FILES if (path / n).exists()]
+    if held and not overwrite:
+        raise ValueError(f"{path} already holds a flight ({', '.join(held)}): choose another --log-dir "
+                         "or pass --overwrite")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"cannot write logs into {path}: {exc.strerror or exc}") from None
+    return path
 
 
 class Phase(str, Enum):
@@ -76,6 +120,22 @@ class Phase(str, Enum):
 
 class PreflightError(RuntimeError):
     pass
+
+
+@contextlib.contextmanager
+def _speak_if_slow(notice: Callable[[str], None], text: str, after_s: float = 0.5):
+    """Say ``text`` (and how long it took) only if the block takes longer than ``after_s``:
+    a first run's numba compile speaks, a cached start stays quiet."""
+    t0 = time.monotonic()
+    timer = threading.Timer(after_s, notice, [text + " ..."])
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+        if time.monotonic() - t0 > after_s:
+            notice(f"  done in {time.monotonic() - t0:.1f} s")
 
 
 # ArduCopter custom_mode numbers the output modes may fly in.
@@ -109,7 +169,10 @@ class SessionOptions:
     # (the embedded vehicle / SITL: the autopilot flies its own motors until engage)
     motors_handover: bool = False
     lockstep_timeout_s: float = 2.0
+    overwrite: bool = False  # a log_dir that already holds a flight: refused unless True
     status: Callable[[str], None] | None = None  # live status line sink (~2 Hz)
+    notice: Callable[[str], None] | None = None  # one line per wait: what it waits for, alive, why it gave up
+    notice_every_s: float = 10.0  # a long wait says it is alive this often (wall time)
     realtime: bool = False  # SCHED_FIFO for the control phase (loop.realtime_priority)
     inject_fault: str | None = None  # tests only: "nan" | "exception" at 1 s after engage
     # ArduCopter, from the ground: arm in GUIDED and take off to this height (m above home)
@@ -214,7 +277,7 @@ class Session:
         self._vt_notified = -math.inf
         self._latest: dict[str, tuple] = {}  # newest message of each type (for the warm-up)
         self._wall_offset = time.time() - time.monotonic()  # fixed for the session
-        self.signals = 0  # SIGINT/SIGTERM received (a second one ends a landing wait)
+        self.signals = 0  # signals received (a second one ends a landing wait)
         self.landing: dict[str, Any] = {}
 
     # -- plumbing ---------------------------------------------------------------------
@@ -278,6 +341,10 @@ class Session:
 
     def _send(self, msg, t_wall_s: float | None = None) -> None:
         self.link.send(msg, t_wall_s)
+
+    def _notice(self, text: str) -> None:
+        if self.opts.notice is not None:
+            self.opts.notice(text)
 
     def _status(self, text: str) -> None:
         if self.opts.status is None:
@@ -469,10 +536,6 @@ class Session:
     _gps_fix: int | None = None
     _servo_restore: dict | None = None
 
-    def _say(self, text: str) -> None:
-        if self.opts.status is not None:
-            self.opts.status(text)
-
     async def _takeoff(self, params: dict) -> None:
         """GUIDED takeoff; for ALT_HOLD also wait for the pilot's throttle in its hold band:
         ArduCopter arms only at idle throttle, and ALT_HOLD entered with the stick there
@@ -480,12 +543,12 @@ class Session:
         from sitl_ctl.link import ardupilot_flight as af
         from sitl_ctl.link.params import ParamClient
 
-        def ended() -> bool:  # Ctrl-C / SIGTERM while waiting
+        def ended() -> bool:  # a signal (Ctrl-C) while waiting
             return self.end_reason is not None
 
         try:
             self.preflight["takeoff"] = await af.takeoff(self.link, self.opts.takeoff_m, abort=ended,
-                                                         ready_timeout_s=self.opts.ready_timeout_s, say=self._say)
+                                                         ready_timeout_s=self.opts.ready_timeout_s, say=self._notice)
         except af.TakeoffError as exc:
             raise PreflightError(str(exc)) from None
         if _PREFERRED_MODE[self.mode] != 2:
@@ -494,7 +557,7 @@ class Session:
         thr_dz = await ParamClient(self.link).read_async("THR_DZ", 0.3, 2)
         band = af.throttle_hold_band_us(params.get(f"RC{ch}_MIN", 1000.0), params.get(f"RC{ch}_MAX", 2000.0),
                                         100.0 if thr_dz is None else thr_dz)
-        self._say(f"takeoff: holding in GUIDED; centre the throttle (RC{ch} {band[0]:.0f}..{band[1]:.0f} us) "
+        self._notice(f"takeoff: holding in GUIDED; centre the throttle (RC{ch} {band[0]:.0f}..{band[1]:.0f} us) "
                   f"to go on in ALT_HOLD")
         try:
             ok, pwm = await af.wait_throttle_centred(self.link, band, self.opts.engage_timeout_s, ch, ended)
@@ -506,7 +569,7 @@ class Session:
                                  f"stays in GUIDED")
 
     async def _land(self) -> dict:
-        """LAND and wait for the disarm; a second SIGINT/SIGTERM ends the wait (not the landing)."""
+        """LAND and wait for the disarm; a second signal (Ctrl-C again) ends the wait, not the landing."""
         from sitl_ctl.link.ardupilot_flight import land
 
         v = self.link.vehicle
@@ -514,7 +577,7 @@ class Session:
             return {}  # nothing to land (never armed, or refused to)
         if not v.is_ardupilot:
             return {"disarmed": False, "note": "--land is ArduCopter's LAND mode; not sent"}
-        self._say("land: LAND, waiting for the touchdown and disarm (Ctrl-C again stops waiting)")
+        self._notice("land: LAND, waiting for the touchdown and disarm (Ctrl-C again stops waiting)")
         try:
             return await land(self.link, self.opts.land_timeout_s, abort=lambda: self.signals >= 2)
         except Exception as exc:  # a dead link: the vehicle is in whatever mode it was
@@ -546,13 +609,18 @@ class Session:
     async def run(self) -> SessionResult:
         loop = asyncio.get_running_loop()
         installed = []
-        for sig, reason in ((signal.SIGINT, EndReason.SIGINT), (signal.SIGTERM, EndReason.SIGTERM)):
+        for sig, reason in ((signal.SIGINT, EndReason.SIGINT), (signal.SIGTERM, EndReason.SIGTERM),
+                            (signal.SIGHUP, EndReason.SIGHUP), (signal.SIGQUIT, EndReason.SIGQUIT)):
             try:
                 loop.add_signal_handler(sig, self._on_signal, reason, f"received {sig.name}")
                 installed.append(sig)
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
-        self.log_dir.mkdir(parents=True, exist_ok=True)
+        claim_log_dir(self.log_dir, self.opts.overwrite)
+        self._checkpoint_every = max(1, int(round(self.cfg.rate_hz)))
+        # Written now so that a session killed outright still leaves its configuration.
+        self.log.meta.update({"kind": "fly", "pipeline": self.cfg.to_dict(), "tlog": str(self.tlog_path)})
+        self._write_summary(None, "running (a session that did not finish: killed, or the machine stopped)", {})
         self.ticker = (LockstepTicker(self.cfg.rate_hz, timeout_s=self.opts.lockstep_timeout_s) if self.lockstep
                        else WallClockTicker(self.cfg.rate_hz))
         reader_fd = None
@@ -560,6 +628,7 @@ class Session:
             self.phase = Phase.CONNECT
             # Built before the first message so that it sees every input a replay will.
             self.pipeline = Pipeline(self.cfg)
+            self._notice(f"connecting to {self.opts.url}; waiting for the vehicle's heartbeat (10 s)")
             self.link = self._open_link()
             reader_fd = self.link.fileno()
             if reader_fd is not None:  # read on arrival: receipt times are true arrival times
@@ -573,6 +642,8 @@ class Session:
                 else:
                     await self.link.wait_heartbeat_async(10.0)
                 self.phase = Phase.PREFLIGHT
+                self._notice(f"vehicle {self.link.vehicle.describe() if self.link.vehicle else '?'}; preflight: "
+                             "type and mode, parameters, stream rates, GPS fix")
                 await self._preflight()
             except (PreflightError, OutputError) as exc:
                 self.stop(EndReason.PREFLIGHT_FAILED, str(exc))
@@ -581,20 +652,27 @@ class Session:
             if self.end_reason is None:
                 self.phase = Phase.WAIT
                 if not self.opts.engage_now:
-                    ok = await self._pace(self.opts.engage_timeout_s, self._switch_high)
+                    ok = await self._wait_for_switch()
                     if not ok:
                         self.stop(EndReason.NOT_ENGAGED, f"engage switch (channel {self.opts.engage_channel}) "
                                                          f"not high within {self.opts.engage_timeout_s:g} s")
             if self.end_reason is None:
                 self.phase = Phase.CONTROL
-                self._warm_up()
+                with _speak_if_slow(self._notice, "compiling the controller and estimator kernels (first run "
+                                                  "after an install; cached afterwards)"):
+                    self._warm_up()
                 if self._servo_restore:
                     await self._set_params({k: 58.0 + int(k[5]) for k in self._servo_restore})
                 with realtime_priority(self.opts.realtime) as rt:
                     self.preflight["realtime"] = rt.active if not rt.error else rt.error
                     await self._control()
         except Exception as exc:  # anything unforeseen still releases and closes
-            self.stop(EndReason.EXCEPTION, f"{type(exc).__name__}: {exc}")
+            from sitl_ctl.link.connection import LinkError
+
+            if isinstance(exc, (LinkError, OSError)) and self.phase is Phase.CONNECT:
+                self.stop(EndReason.PREFLIGHT_FAILED, str(exc))  # refused, no such device, no route
+            else:
+                self.stop(EndReason.EXCEPTION, f"{type(exc).__name__}: {exc}")
         finally:
             try:
                 if self.link is not None and not self.link.closed and self.phase in (Phase.CONTROL, Phase.WAIT):
@@ -612,6 +690,26 @@ class Session:
                     loop.remove_signal_handler(sig)
                 result = self._finish()
         return result
+
+    async def _wait_for_switch(self) -> bool:
+        """WAIT: until the engage switch is high, saying so at the start and every
+        ``notice_every_s`` while it lasts (with the channel's value), within engage_timeout_s."""
+        opts = self.opts
+        ch = opts.engage_channel
+        self._notice(f"waiting for RC{ch} high (>= {opts.engage_threshold_us} us) to engage: flip the switch, "
+                     f"or use --engage-now on SITL (giving up after {opts.engage_timeout_s:g} s)")
+        t0 = time.monotonic()
+        left = opts.engage_timeout_s
+        while left > 0 and self.end_reason is None:
+            if await self._pace(min(opts.notice_every_s, left), self._switch_high):
+                self._notice(f"RC{ch} high: engaging")
+                return True
+            left = opts.engage_timeout_s - (time.monotonic() - t0) if not self.lockstep else left - opts.notice_every_s
+            if left > 0:
+                val = self.rc[ch - 1] if self.rc is not None and len(self.rc) >= ch else None
+                self._notice(f"  still waiting for RC{ch} high: RC{ch} = {'no RC_CHANNELS yet' if val is None else f'{val} us'}, "
+                             f"{opts.engage_timeout_s - left:.0f} of {opts.engage_timeout_s:g} s")
+        return False
 
     def _warm_up(self) -> None:
         """One throwaway tick on a copy of the pipeline, so that the first real tick does not
@@ -647,7 +745,14 @@ class Session:
                     break
                 vt_sent = self.t_vehicle_s
             else:
+                prev_wake = ticker.wake_s
                 await ticker.wait()
+                # Our own process stalled (SIGSTOP, swap, a blocking call): what it drains now
+                # looks fresh but the commands it sent meanwhile were stale.
+                if ticker.wake_s - prev_wake > opts.stale_s:
+                    self.stop(EndReason.STALLED, f"our loop stalled for {ticker.wake_s - prev_wake:.3f} s "
+                                                 f"(> {opts.stale_s:g} s)")
+                    break
             self._ingest()
             # failsafes that do not need the tick
             # Lost = nothing for heartbeat_timeout_s past the due time of the next 1 Hz beat.
@@ -701,6 +806,8 @@ class Session:
             row["loop.compute_s"] = t_sent - ticker.wake_s
             row["loop.tick_wall_s"] = t_tick
             self.log.append(row)
+            if self.ticks % self._checkpoint_every == 0:
+                self.log.checkpoint(self.runlog_path)  # a killed session loses at most ~1 s of rows
             elapsed = row["t_s"] - pipe.t_engage_s
             age_gps = res.state.ages_s.get("gps", 0.0) if self.cfg.estimator == "ecf" else 0.0
             if age_gps > opts.gps_stale_s:
@@ -765,8 +872,8 @@ class Session:
         buffer (a frozen process, a stalled radio) and ArduCopter SITL drops what is buffered
         on its TCP port when we close first. The vehicle would then fly our last sticks until
         its RC_OVERRIDE_TIME runs out after it wakes. Keep releasing at 10 Hz until the
-        vehicle is heard again (then 0.5 s more), for at most ``silent_release_s``; a
-        SIGINT/SIGTERM ends this wait."""
+        vehicle is heard again (then 0.5 s more), for at most ``silent_release_s``; a signal
+        ends this wait."""
         t0 = time.monotonic()
         t_end = t0 + self.opts.silent_release_s
         heard = None
@@ -780,6 +887,15 @@ class Session:
                 t_end = min(t_end, time.monotonic() + 0.5)
         self.detail += (f" (released again until the vehicle was heard, {heard:.1f} s later)" if heard is not None
                         else f" (vehicle still silent after {time.monotonic() - t0:.1f} s more of releases)")
+
+    def _write_summary(self, end_reason: str | None, detail: str, loop_summary: dict) -> None:
+        """session.json, atomically (temp file + rename)."""
+        path = self.log_dir / "session.json"
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps({"pipeline": self.cfg.to_dict(), "end_reason": end_reason, "detail": detail,
+                                   "loop": loop_summary, "preflight": self.preflight, "landing": self.landing},
+                                   indent=2, default=str))
+        os.replace(tmp, path)
 
     def _finish(self) -> SessionResult:
         from sitl_ctl.metrics import tracking_summary
@@ -809,9 +925,7 @@ class Session:
             tracking = {k: None for k in ("rmse_position_m", "final_position_error_m", "max_position_error_m",
                                           "max_tilt_deg")}
             tracking.update({"saturation_fraction": 0.0, "diverged": False, "duration_s": 0.0})
-        (self.log_dir / "session.json").write_text(json.dumps(
-            {"pipeline": self.cfg.to_dict(), "end_reason": reason.value, "detail": self.detail,
-             "loop": loop_summary, "preflight": self.preflight, "landing": self.landing}, indent=2, default=str))
+        self._write_summary(reason.value, self.detail, loop_summary)
         veh = self.link.vehicle.describe() if self.link is not None and self.link.vehicle is not None else ""
         return SessionResult(reason.value, self.detail, loop_summary, tracking, str(self.tlog_path),
                              str(self.runlog_path), str(self.log_dir), self.ticks, self.releases_sent, veh,

@@ -1,4 +1,4 @@
-"""``sitl-ctl simulate``: the offline flight a user runs first (issue 3 item 10, issue 4 item 4)."""
+"""``sitl-ctl simulate``: the offline flight a user runs first."""
 from __future__ import annotations
 
 import json
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-CONTROLLERS = ("four-step", "two-step", "cascade", "se3")
-TRAJECTORIES = ("hover", "step", "circle", "figure8", "waypoints")
+from sitl_ctl.cli_options import TrajectoryParam, controller_option, trajectory_epilog, trajectory_help
+from sitl_ctl.control.registry import DEFAULT_CONTROLLER, LoopMode, YawMode, choices
 
 
 def _floats(text: str, n: int | None, what: str) -> tuple[float, ...]:
@@ -22,6 +22,9 @@ def _floats(text: str, n: int | None, what: str) -> tuple[float, ...]:
     if not all(math.isfinite(v) for v in vals):
         raise click.BadParameter(f"{what}: {text!r} has a non-finite number")
     return vals
+
+
+MAX_DURATION_S = 7200.0  # two simulated hours
 
 
 def _parse_inertia_change(ctx, param, value):
@@ -115,18 +118,19 @@ def _fmt(v) -> str:
     return str(v)
 
 
-@click.command("simulate")
-@click.option("--controller", type=click.Choice(CONTROLLERS), default="two-step", show_default=True,
-              help="Position controller: the thesis's four-step (4.2) or two-step (4.3) law, or a baseline.")
+@click.command("simulate", epilog=trajectory_epilog(rc=False))
+@controller_option(DEFAULT_CONTROLLER.value,
+                   help="Position controller: the thesis's four-step (4.2) or two-step (4.3) law, or a baseline.")
 @click.option("--gains", "preset", metavar="PRESET", default=None,
               help="Gain preset name (sitl_ctl/data/gains) or TOML path; default: the controller's own.")
-@click.option("--trajectory", type=click.Choice(TRAJECTORIES), default="hover", show_default=True,
-              help="Reference P_d(t) (analytic derivatives to the 4th).")
+@click.option("--trajectory", type=TrajectoryParam(rc=False), default="hover", show_default=True,
+              help="Reference P_d(t) (analytic derivatives to the 4th): " + trajectory_help(rc=False))
 @click.option("--ref", "ref_params", multiple=True, callback=_parse_ref_params, metavar="KEY=VALUE",
-              help="Reference parameter (repeatable), e.g. --ref radius_m=2 --ref omega_rad_s=0.8.")
+              help="The reference's own keyword argument in SI units (repeatable), e.g. --ref radius_m=2 "
+                   "--ref omega_rad_s=0.8; beside --trajectory's keys, not the same argument twice.")
 @click.option("--duration", "duration_s", type=float, default=10.0, show_default=True, metavar="S",
               help="Simulated time (s).")
-@click.option("--mode", type=click.Choice(["sampled", "continuous"]), default="sampled", show_default=True,
+@click.option("--mode", type=click.Choice(choices(LoopMode)), default=LoopMode.SAMPLED.value, show_default=True,
               help="sampled: controller at --rate with zero-order hold through the mixer (a real flight). "
                    "continuous: controller at every integrator stage, adaptive states integrated with "
                    "the plant (reproducing chapter 4; slow).")
@@ -158,7 +162,7 @@ def _fmt(v) -> str:
 @click.option("--thrust", type=click.Choice(["commanded", "pilot"]), default="commanded", show_default=True,
               help="commanded: T = m |mu_d - g e3| (D.2); pilot: a simulated human holds altitude by "
                    "throttle (the flights' semi-automatic mode).")
-@click.option("--yaw", "yaw_mode", type=click.Choice(["thesis", "setpoint"]), default="thesis", show_default=True,
+@click.option("--yaw", "yaw_mode", type=click.Choice(choices(YawMode)), default=YawMode.THESIS.value, show_default=True,
               help="thesis: q_d3 = 0 (App. C, heading free); setpoint: track the reference's yaw.")
 @click.option("--offset", "initial_offset", callback=_parse_vec3, default=None, metavar="N,E,D",
               help="Initial position error: start at P_d(0) + offset (m).")
@@ -179,15 +183,26 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
 
       sitl-ctl simulate --controller two-step --trajectory circle --duration 20
 
-      sitl-ctl simulate --controller four-step --gains thesis-4step-sim --mode continuous --duration 2
+      sitl-ctl simulate --controller two-step --gains thesis-2step-sim --mode continuous --trajectory step --duration 1
     """
     from sitl_ctl.control.registry import ControllerOptions
     from sitl_ctl.model.wind import flight_gusts_for
     from sitl_ctl.params import ParamError
     from sitl_ctl.sim.closed_loop import SimConfig, SimError, simulate as run
 
-    if not (math.isfinite(duration_s) and duration_s > 0):
-        raise click.BadParameter(f"must be > 0 s, got {duration_s}", param_hint="--duration")
+    from sitl_ctl.extras import require
+    from sitl_ctl.outpaths import Report, check_dir, check_file
+
+    if not (math.isfinite(duration_s) and 0 < duration_s <= MAX_DURATION_S):
+        raise click.BadParameter(f"must be in (0, {MAX_DURATION_S:g}] s (a run is held in memory), got {duration_s}",
+                                 param_hint="--duration")
+    if plot_dir is not None:
+        require("matplotlib", "--plot")
+    if mode == "continuous" and solver != "rk4":
+        require("scipy", f"--solver {solver}")
+    check_file(json_path, "--json")
+    check_file(save_path, "--save")
+    check_dir(plot_dir, "--plot")
     if save_path is not None and save_path.suffix != ".npz":
         raise click.BadParameter(f"{save_path}: the file name must end in .npz", param_hint="--save")
     note = None
@@ -199,6 +214,11 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         else:
             estimator = "truth"
             note = "note: the estimator package is not available; the controller sees the true state"
+    overlap = sorted(set(trajectory.kwargs) & set(ref_params))
+    if overlap:
+        raise click.BadParameter(f"{', '.join(overlap)} already set by --trajectory {trajectory}", param_hint="--ref")
+    ref_params = {**trajectory.kwargs, **ref_params}
+    trajectory_text, trajectory = str(trajectory), trajectory.name
     resolved = preset
     try:
         from sitl_ctl.control import registry
@@ -233,6 +253,7 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         "controller": controller,
         "gains": resolved,
         "trajectory": trajectory,
+        "reference_kwargs": ref_params,  # what --trajectory's keys and --ref made of it (SI)
         "duration_s": duration_s,
         "simulated_s": s.get("simulated_s"),
         "scored_axes": s.get("scored_axes"),  # NE with --thrust pilot (altitude is the pilot's)
@@ -262,28 +283,20 @@ def simulate(controller, preset, trajectory, ref_params, duration_s, mode, rate_
         report["attitude_error_rms_deg"] = s.get("attitude_error_rms_deg")
         report["position_estimate_rms_m"] = s.get("position_estimate_rms_m")
 
+    out = Report(json_path)
     width = max(len(k) for k in report)
-    click.echo(f"sitl-ctl simulate: {controller} ({resolved}) on {trajectory}, {mode}")
+    out.echo(f"sitl-ctl simulate: {controller} ({resolved}) on {trajectory_text}, {mode}")
     for key, val in report.items():
-        if key in ("controller", "gains", "trajectory", "mode") or (key == "diverged_reason" and not val):
+        if key in ("controller", "gains", "trajectory", "reference_kwargs", "mode") or (key == "diverged_reason" and not val):
             continue
-        click.echo(f"  {key:<{width}}  {_fmt(val)}")
+        out.echo(f"  {key:<{width}}  {_fmt(val)}")
 
     if save_path is not None:
         result.save_npz(save_path)
-        click.echo(f"saved {save_path}")
-    if json_path is not None:
-        text = json.dumps(report, indent=2)
-        if str(json_path) == "-":
-            click.echo(text)
-        else:
-            json_path.parent.mkdir(parents=True, exist_ok=True)
-            json_path.write_text(text + "\n")
-            click.echo(f"wrote {json_path}")
+        out.echo(f"saved {save_path}")
+    out.write_json(json.dumps(report, indent=2))
     if plot_dir is not None:
-        try:
-            from sitl_ctl.plot import plot_run
-        except ImportError as exc:
-            raise click.ClickException(f"--plot needs sitl_ctl.plot ({exc})") from None
+        from sitl_ctl.plot import plot_run
+
         paths = plot_run(result.arrays, dict(result.meta, summary=s), plot_dir)
-        click.echo(f"wrote {len(paths)} figures to {plot_dir}")
+        out.echo(f"wrote {len(paths)} figures to {plot_dir}")

@@ -1,6 +1,6 @@
 """Offline closed loop: reference -> (estimator) -> controller -> mixer -> plant (4.1)-(4.4).
 
-Two ways to run a controller (issue 3, "continuous" and "sampled"):
+Two ways to run a controller ("continuous" and "sampled"):
 
 - **sampled** (the default, what every MAVLink flight is): ``controller.step`` at
   ``control_hz`` with its command held (zero-order hold) over the control period; the
@@ -12,7 +12,7 @@ Two ways to run a controller (issue 3, "continuous" and "sampled"):
   evaluated at every integrator stage and its adaptive states theta are integrated with
   the plant, on the augmented state z = [x, theta]: classical RK4 at ``continuous_dt_s``
   (default 2e-5 s: the published two-step gains are stiff and RK4 at 1e-4 s diverges,
-  DESIGN.md) or one of scipy's adaptive solvers (``continuous_solver="LSODA"`` etc.),
+  docs/thesis-notes.md) or one of scipy's adaptive solvers (``continuous_solver="LSODA"`` etc.),
   segment by segment between log instants. The wrench acts on the plant directly, as in
   the thesis's Matlab simulations (no mixer, no PWM limits); the ``saturated`` column
   then says whether the mixer *would* have saturated at the log instant. ``project`` is
@@ -60,7 +60,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from sitl_ctl import metrics
-from sitl_ctl.control.registry import ControllerOptions
+from sitl_ctl.control.registry import ControllerOptions, LoopMode, choices
 from sitl_ctl.estimation.ecf import EcfParams
 from sitl_ctl.estimation.estimator import EstimatorParams, StateEstimator
 from sitl_ctl.frames import q_to_euler_rows
@@ -74,7 +74,7 @@ from sitl_ctl.sim.sensor_loop import GPS_DUE, POOL_LOW, RAW_IMU, RAW_MAG, advanc
 
 __all__ = ["SimError", "SimConfig", "SimResult", "PilotThrottle", "simulate", "euler_zyx"]
 
-MODES = ("sampled", "continuous")
+MODES = choices(LoopMode)
 ESTIMATORS = ("truth", "ecf")
 THRUST_SOURCES = ("commanded", "pilot")
 CONTINUOUS_SOLVERS = ("rk4", "LSODA", "Radau", "BDF", "DOP853", "RK45")
@@ -606,8 +606,11 @@ class _Estimation:
 def _make_state_estimator(config: SimConfig, sensor_params):
     """StateEstimator (sitl_ctl.estimation.estimator) for ``config.estimator``, told the
     simulated world's magnetic field, gravity and home (what a user would configure)."""
-    params = EstimatorParams(ecf=EcfParams(mag_field_ned=tuple(sensor_params.mag_field_ned_gauss),
-                                           g_m_s2=config.vehicle.g_m_s2))
+    # the world's field: configured, or the WMM at home on the world's date (the estimator
+    # evaluates the same model at the same home)
+    field = sensor_params.mag_field_ned_gauss
+    params = EstimatorParams(ecf=EcfParams(mag_field_ned=tuple(field) if field is not None else None,
+                                           g_m_s2=config.vehicle.g_m_s2), mag_year=sensor_params.mag_year)
     return StateEstimator(config.estimator, params, home=sensor_params.home)
 
 
@@ -809,7 +812,9 @@ def _run_continuous(config, plant, controller, reference, wind, pilot, log, prog
                     if not np.all(np.isfinite(z)):
                         break
             else:
-                from scipy.integrate import solve_ivp
+                from sitl_ctl.extras import load
+
+                solve_ivp = load("scipy.integrate", f"the {config.continuous_solver} solver").solve_ivp
 
                 pieces = [(t, t + dt_ctl)]
                 if changed is False and t < t_change < t + dt_ctl:  # restart the solver at the jump
