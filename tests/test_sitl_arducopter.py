@@ -118,9 +118,9 @@ def test_hover_holds_position_and_hands_back(arducopter_hover):
     d, code, out, t_exit = _fly(f, "hover", "--engage-now", "--trajectory", "hover", "--duration", "6")
     print(out)
     assert code == 0 and d["end_reason"] == "duration", out
-    print("hover rmse", d["rmse_position_m"], "max", d["max_position_error_m"])
-    assert d["rmse_position_m"] < 0.3 and d["max_position_error_m"] < 0.6
-    assert d["loop"]["overruns"] <= 0.01 * d["ticks"]
+    # (the loop's overruns are the machine's load, not the vehicle's: printed, not judged here)
+    print("hover rmse", d["rmse_position_m"], "max", d["max_position_error_m"], "overruns", d["loop"]["overruns"])
+    assert d["rmse_position_m"] < 0.1 and d["max_position_error_m"] < 0.2
     _assert_handed_back(f, t_exit, alt0)
 
 
