@@ -57,13 +57,16 @@ def _fmt(v, unit="", nd=3):
 def print_summary(d: dict, err: bool = False) -> None:
     lp = d["loop"]
     lines = [
-        f"fly: {d['controller']} ({d['gains'] or 'default gains'}), {d['output']} output, {d['trajectory']}",
+        f"fly: {d['controller']} ({d['gains'] or 'default gains'}), {d['output']} output, {d['trajectory']}, "
+        f"altitude {d.get('altitude')}",
         f"  ended: {d['end_reason']} ({d.get('end_detail', '')})",
         f"  flown {_fmt(d.get('duration_s'), ' s', 2)}, {d['ticks']} ticks",
-        "  tracking (horizontal; altitude is the pilot's):",
+        "  tracking (horizontal):",
         f"    rmse {_fmt(d['rmse_position_m'], ' m')}   final {_fmt(d['final_position_error_m'], ' m')}   "
         f"max {_fmt(d['max_position_error_m'], ' m')}   max tilt {_fmt(d['max_tilt_deg'], ' deg', 1)}   "
         f"diverged {d['diverged']}",
+        f"  altitude ({'error to our target' if d.get('altitude') in ('hold', 'auto') else 'change since engage; the pilot holds it'}):"
+        f" rmse {_fmt(d.get('rmse_altitude_m'), ' m')}   max {_fmt(d.get('max_altitude_error_m'), ' m')}",
         f"  loop{' (lockstep: achieved = wall ticks per second)' if lp.get('lockstep') else ''}: "
         f"target {_fmt(lp.get('rate_hz_target'), ' Hz', 0)}  achieved {_fmt(lp.get('rate_hz_achieved'), ' Hz', 1)}"
         f"  jitter p50/p99 {_fmt(lp.get('jitter_p50_ms'), '', 3)}/{_fmt(lp.get('jitter_p99_ms'), ' ms', 3)}"
@@ -79,14 +82,16 @@ def print_summary(d: dict, err: bool = False) -> None:
     if ld:
         lines.append(f"  landing: LAND, {'disarmed after %.1f s' % ld['land_s'] if ld.get('disarmed') else 'not disarmed'}"
                      f"{' (' + ld['note'] + ')' if ld.get('note') else ''}")
+    if d.get("preflight", {}).get("px4_offboard"):
+        lines.insert(2, f"  px4: {d['preflight']['px4_offboard']}")
     click.echo("\n".join(lines), err=err)
 
 
 def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gains=None, trajectory="hover",
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
             sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
-            props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, overwrite=False, realtime=False, trajectory_kw=None,
-            pilot_sticks=None, takeoff_m=None, land=False) -> dict:
+            props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, overwrite=False, realtime=False,
+            trajectory_kw=None, pilot_sticks=None, altitude=None, takeoff_m=None, land=False) -> dict:
     """Run one session and return the JSON summary (the ``fly`` command's engine)."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
     from sitl_ctl.runtime.session import Session, SessionOptions
@@ -116,7 +121,8 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
                                  param_hint="--pilot-sticks")
     cfg = PipelineConfig(output=output, controller=controller, gains=gains, trajectory=trajectory,
                          trajectory_kw=dict(trajectory_kw or {}), rate_hz=rate_hz,
-                         time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run)
+                         time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run,
+                         altitude=altitude)
     from sitl_ctl.runtime.session import claim_log_dir
 
     log_dir = claim_log_dir(Path(log_dir) if log_dir else _default_log_dir(), overwrite)
@@ -171,7 +177,13 @@ def _set_guid_options(url: str) -> None:
                    "Default: start the embedded vehicle and fly it.")
 @click.option("--output", type=click.Choice([m.value for m in OutputMode]), default="angles", show_default=True,
               help="angles: RC override roll/pitch/yaw (STABILIZE/ALT_HOLD); rates: SET_ATTITUDE_TARGET body rates "
-                   "(GUIDED_NOGPS, GUID_OPTIONS bit 3); motors: per-motor PWM by (G.7)-(G.10) (SITL/props off).")
+                   "(ArduCopter GUIDED_NOGPS with GUID_OPTIONS bit 3; PX4 OFFBOARD, entered at engage and left to "
+                   "LOITER at release); motors: per-motor PWM by (G.7)-(G.10) (SITL/props off).")
+@click.option("--altitude", type=click.Choice(["pilot", "hold", "auto"]), default=None,
+              help="pilot: the pilot's throttle passed through (the thesis's semi-automatic mode; default for angles); "
+                   "hold: throttle stick = climb rate as in ALT_HOLD, sitl-ctl holds the altitude on the thrust it "
+                   "sends (default for rates and motors); auto: the controller's own thrust (App. D), tracking "
+                   "the trajectory's altitude too (rates and motors).")
 @controller_option(DEFAULT_CONTROLLER)
 @click.option("--gains", default=None, help="Gain preset name or TOML file (default: the controller's).")
 @click.option("--trajectory", type=TrajectoryParam(), default=None,
@@ -216,9 +228,9 @@ def _set_guid_options(url: str) -> None:
               help="At the end (whatever ends the session, after the release): LAND and wait for the disarm.")
 @click.option("--i-confirm-props-off", "props_off", is_flag=True,
               help="Required for --output motors against anything but the embedded vehicle.")
-def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s, log_dir,
-        overwrite, json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m, estimator, set_mode,
-        realtime, takeoff_m, land, props_off):
+def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s,
+        log_dir, overwrite, json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m,
+        estimator, set_mode, realtime, takeoff_m, land, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
     position from where the vehicle is at engage; the pilot keeps the throttle.
 
@@ -266,8 +278,9 @@ def fly(connect, output, controller, gains, trajectory, stick_speed_m_s, pilot_s
                     rate_hz=rate_hz, duration_s=duration_s, log_dir=log_dir, lockstep=lockstep,
                     engage_now=engage_now, dry_run=dry_run, sysid=sysid, engage_channel=engage_channel,
                     stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
-                    set_mode=set_mode, status=_status_sink, notice=_notice_sink, realtime=realtime, trajectory_kw=trajectory_kw,
-                    pilot_sticks=pilot_sticks, overwrite=overwrite, takeoff_m=takeoff_m, land=land)
+                    set_mode=set_mode, status=_status_sink, notice=_notice_sink, realtime=realtime,
+                    trajectory_kw=trajectory_kw, pilot_sticks=pilot_sticks, overwrite=overwrite, altitude=altitude,
+                    takeoff_m=takeoff_m, land=land)
     except (ValueError, OSError) as exc:
         raise BadInput(str(exc)) from None
     if sys.stderr.isatty():
