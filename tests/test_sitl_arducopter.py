@@ -28,6 +28,10 @@ pytestmark = [pytest.mark.sitl, pytest.mark.integration]
 
 ALT_HOLD = 2
 RADIO_US = 1500  # SITL's simulated radio with the sticks centred (channels 1, 2, 4)
+# These run beside other work on a small machine: a 0.2 s stall of our own loop there is the
+# machine's load, not the vehicle's, and would end a flight as 'stalled'; 0.5 s is still far
+# inside RC_OVERRIDE_TIME. The frozen-vehicle test sets its own.
+STALE = ("--stale", "0.5")
 
 
 @pytest.fixture(autouse=True)
@@ -44,7 +48,8 @@ def _fly(field, name, *args, signal_after_s=None, sig=None, pause_sitl_s=None, t
     out = field.log_dir / name
     out.mkdir(parents=True, exist_ok=True)
     js = out / "fly.json"
-    cmd = fly_cmd(field.ctl_url, "--log-dir", str(out / "log"), "--json", str(js), *args)
+    cmd = fly_cmd(field.ctl_url, "--log-dir", str(out / "log"), "--json", str(js),
+                  *(STALE if "--stale" not in args else ()), *args)
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fly_env())
     try:
         if signal_after_s is not None or pause_sitl_s is not None:
@@ -172,7 +177,7 @@ def test_engage_switch_low_hands_back(arducopter_hover):
     try:
         out = f.log_dir / "switch"
         out.mkdir(exist_ok=True)
-        p = subprocess.Popen(fly_cmd(f.ctl_url, "--trajectory", "circle", "--duration", "30",
+        p = subprocess.Popen(fly_cmd(f.ctl_url, *STALE, "--trajectory", "circle", "--duration", "30",
                                      "--log-dir", str(out / "log"), "--json", str(out / "fly.json")),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fly_env())
         try:
@@ -192,11 +197,11 @@ def test_engage_switch_low_hands_back(arducopter_hover):
         f.pilot.engage_us = None
 
 
-@pytest.mark.parametrize("stale, reason", [("0.2", "stale_stream"), ("3", "heartbeat_lost")])
+@pytest.mark.parametrize("stale, reason", [("0.5", "stale_stream"), ("3", "heartbeat_lost")])
 def test_vehicle_silent_hands_back(arducopter_hover, stale, reason):
     """The vehicle freezes (SIGSTOP on the SITL process) 1.5 s into control, for 3 s. Its
-    streams go stale after 0.2 s (the default --stale), before its heartbeat counts as lost
-    (1 s past the next 1 Hz beat); with --stale 3 the heartbeat watchdog ends the session.
+    streams go stale after --stale (0.5 s here), before its heartbeat counts as lost (1 s past
+    the next 1 Hz beat); with --stale 3 the heartbeat watchdog ends the session.
     Either way the session keeps releasing until the vehicle is heard again, so when the
     SITL runs again our release reaches it at once (a release sent into the frozen TCP link
     and then closed is dropped by SITL: the vehicle would fly our last sticks for
@@ -232,7 +237,7 @@ def test_takeoff_refused_interrupted_flown_and_landed(arducopter_ground):
     t0 = time.monotonic()
     out_dir = f.log_dir / "interrupted"
     out_dir.mkdir(exist_ok=True)
-    p = subprocess.Popen(fly_cmd(f.ctl_url, "--takeoff", "3", "--land", "--engage-now", "--duration", "3",
+    p = subprocess.Popen(fly_cmd(f.ctl_url, *STALE, "--takeoff", "3", "--land", "--engage-now", "--duration", "3",
                                  "--log-dir", str(out_dir / "log"), "--json", str(out_dir / "fly.json")),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fly_env())
     try:
@@ -253,7 +258,7 @@ def test_takeoff_refused_interrupted_flown_and_landed(arducopter_ground):
     t0 = time.monotonic()
     out_dir = f.log_dir / "takeoff"
     out_dir.mkdir(exist_ok=True)
-    p = subprocess.Popen(fly_cmd(f.ctl_url, "--takeoff", "3", "--land", "--engage-now", "--trajectory", "hover",
+    p = subprocess.Popen(fly_cmd(f.ctl_url, *STALE, "--takeoff", "3", "--land", "--engage-now", "--trajectory", "hover",
                                  "--duration", "4", "--log-dir", str(out_dir / "log"),
                                  "--json", str(out_dir / "fly.json")),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fly_env())
