@@ -129,16 +129,20 @@ def test_hover_holds_position_and_hands_back(arducopter_hover):
     _assert_handed_back(f, t_exit, alt0)
 
 
-@pytest.mark.parametrize("trajectory", ["circle", "figure8"])
-def test_trajectory_is_tracked(arducopter_hover, trajectory):
-    """The default circle (R 1 m) and figure-8 (1 m x 0.5 m), 0.5 rad/s after a 2 s spin-up:
-    one lap and a bit."""
+# bounds ~2.5 x what these printed here (circle 0.082 / 0.123 m, figure-8 0.025 / 0.048 m)
+@pytest.mark.parametrize("trajectory, duration, rmse_m, max_m",
+                         [("circle:radius=5,speed=2", "18", 0.2, 0.3), ("figure8", "15", 0.06, 0.12)],
+                         ids=["circle-5m-2ms", "figure8"])
+def test_trajectory_is_tracked(arducopter_hover, trajectory, duration, rmse_m, max_m):
+    """A 5 m circle at 2 m/s (15.7 s a lap) and the default figure-8 (1 m x 0.5 m, 0.5 rad/s),
+    each after a 2 s spin-up: one lap and a bit."""
     f = arducopter_hover
     alt0 = _hovering(f)
-    d, code, out, t_exit = _fly(f, trajectory, "--engage-now", "--trajectory", trajectory, "--duration", "15")
+    name = trajectory.split(":")[0]
+    d, code, out, t_exit = _fly(f, name, "--engage-now", "--trajectory", trajectory, "--duration", duration)
     assert code == 0 and d["end_reason"] == "duration", out
-    print(trajectory, "rmse", d["rmse_position_m"], "max", d["max_position_error_m"], "tilt", d["max_tilt_deg"])
-    assert d["rmse_position_m"] < 0.1 and d["max_position_error_m"] < 0.3 and not d["diverged"]
+    print(name, "rmse", d["rmse_position_m"], "max", d["max_position_error_m"], "tilt", d["max_tilt_deg"])
+    assert d["rmse_position_m"] < rmse_m and d["max_position_error_m"] < max_m and not d["diverged"]
     _assert_handed_back(f, t_exit, alt0)
 
 
