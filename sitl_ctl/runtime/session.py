@@ -11,6 +11,11 @@
     RELEASE    every override released at once (0 on channels 1-8, 65534 on 9-18), the
                release repeated for ``release_s`` (0.5 s), the reason logged, the logs closed
 
+From the ground (ArduCopter, ``takeoff_m``): after the parameter checks of PREFLIGHT, wait
+for the EKF position and a 3D fix, arm in GUIDED and take off with MAV_CMD_NAV_TAKEOFF,
+wait until the altitude holds, then switch to the output's mode. ``land``: after RELEASE
+(whatever ended the session) LAND, and wait for the vehicle to disarm on touchdown.
+
 PX4 (``sitl_ctl.link.px4``): preflight reads the offboard failsafe (COM_OF_LOSS_T,
 COM_OBL_RC_ACT) and reports what PX4 will do if we stop; CONTROL starts by streaming a neutral
 setpoint and switching to OFFBOARD (checked on the ACK and the heartbeat); the vehicle leaving
@@ -162,6 +167,7 @@ class SessionOptions:
     max_error_m: float = 5.0
     gps_stale_s: float = 1.0  # ecf: the estimate's GPS fix older than this (5 missed 5 Hz fixes) disengages
     release_s: float = 0.5
+    silent_release_s: float = 5.0  # vehicle gone silent: keep releasing until it is heard again
     stream_check_s: float = 1.0
     require_gps: bool = True
     set_mode: bool = False  # ask the vehicle for the output's flight mode (SITL / embedded)
@@ -176,6 +182,12 @@ class SessionOptions:
     notice_every_s: float = 10.0  # a long wait says it is alive this often (wall time)
     realtime: bool = False  # SCHED_FIFO for the control phase (loop.realtime_priority)
     inject_fault: str | None = None  # tests only: "nan" | "exception" at 1 s after engage
+    # ArduCopter, from the ground: arm in GUIDED and take off to this height (m above home)
+    # before switching to the output's mode (link/ardupilot_flight.py); needs set_mode
+    takeoff_m: float | None = None
+    ready_timeout_s: float = 60.0  # takeoff: wait this long for the EKF position and a 3D fix
+    land: bool = False  # at the end, after the release: LAND, and wait for the disarm
+    land_timeout_s: float = 120.0
 
 
 @dataclass
@@ -192,6 +204,7 @@ class SessionResult:
     vehicle: str
     config: dict
     preflight: dict = field(default_factory=dict)
+    landing: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         p = self.config
@@ -200,7 +213,8 @@ class SessionResult:
         d.update(self.tracking)
         d.update({"loop": self.loop, "end_reason": self.end_reason, "end_detail": self.detail, "tlog": self.tlog,
                   "controller_log": self.controller_log, "log_dir": self.log_dir, "ticks": self.ticks,
-                  "releases_sent": self.releases_sent, "vehicle": self.vehicle, "preflight": self.preflight})
+                  "releases_sent": self.releases_sent, "vehicle": self.vehicle, "preflight": self.preflight,
+                  "landing": self.landing})
         return d
 
 
@@ -307,6 +321,8 @@ class Session:
         self._vt_notified = -math.inf
         self._latest: dict[str, tuple] = {}  # newest message of each type (for the warm-up)
         self._wall_offset = time.time() - time.monotonic()  # fixed for the session
+        self.signals = 0  # signals received (a second one ends a landing wait)
+        self.landing: dict[str, Any] = {}
         self._stale_limit: dict[str, float] = {}  # per-stream staleness limits other than stale_s
 
     # -- plumbing ---------------------------------------------------------------------
@@ -541,13 +557,17 @@ class Session:
         self.preflight["params"] = dict(params)
         if self.mode is OutputMode.RATES:
             check_rates_allowed(info.autopilot, params)
+        if self.opts.takeoff_m is not None:  # after the checks above: never take off to refuse
+            await self._takeoff(params)
+            info = link.vehicle
         # flight mode
         allowed = _ARDUCOPTER_MODES[self.mode] if info.is_ardupilot else None
         if allowed is not None and info.custom_mode not in allowed:
             if self.opts.set_mode:
                 ack = await link.command_long_async(
                     176, (1, _PREFERRED_MODE[self.mode]), 1.0, 3)  # MAV_CMD_DO_SET_MODE, custom mode enabled
-                await self._pace(0.5, lambda: link.vehicle.custom_mode in allowed)
+                # HEARTBEAT comes at 1 Hz: the new mode shows up to a second after the ACK
+                await self._pace(1.5, lambda: link.vehicle.custom_mode in allowed)
                 if link.vehicle.custom_mode not in allowed:
                     raise PreflightError(f"vehicle refused mode {allowed[_PREFERRED_MODE[self.mode]]} (ack {ack})")
             else:
@@ -623,6 +643,57 @@ class Session:
         self.preflight["offboard_ack_s"] = (None if self._offboard.t_switch is None
                                             else round(time.monotonic() - self._offboard.t_switch, 3))
 
+    async def _takeoff(self, params: dict) -> None:
+        """GUIDED takeoff; for ALT_HOLD also wait for the pilot's throttle in its hold band:
+        ArduCopter arms only at idle throttle, and ALT_HOLD entered with the stick there
+        descends (the vehicle waits in GUIDED, holding its position, meanwhile)."""
+        from sitl_ctl.link import ardupilot_flight as af
+        from sitl_ctl.link.params import ParamClient
+
+        def ended() -> bool:  # a signal (Ctrl-C) while waiting
+            return self.end_reason is not None
+
+        try:
+            self.preflight["takeoff"] = await af.takeoff(self.link, self.opts.takeoff_m, abort=ended,
+                                                         ready_timeout_s=self.opts.ready_timeout_s, say=self._notice)
+        except af.TakeoffError as exc:
+            raise PreflightError(str(exc)) from None
+        if _PREFERRED_MODE[self.mode] != 2:
+            return
+        ch = int(params.get("RCMAP_THROTTLE", 3))
+        thr_dz = await ParamClient(self.link).read_async("THR_DZ", 0.3, 2)
+        band = af.throttle_hold_band_us(params.get(f"RC{ch}_MIN", 1000.0), params.get(f"RC{ch}_MAX", 2000.0),
+                                        100.0 if thr_dz is None else thr_dz)
+        self._notice(f"takeoff: holding in GUIDED; centre the throttle (RC{ch} {band[0]:.0f}..{band[1]:.0f} us) "
+                  f"to go on in ALT_HOLD")
+        try:
+            ok, pwm = await af.wait_throttle_centred(self.link, band, self.opts.engage_timeout_s, ch, ended)
+        except af.TakeoffError as exc:
+            raise PreflightError(str(exc)) from None
+        if not ok:
+            raise PreflightError(f"the pilot's throttle (RC{ch}) reads {pwm} us, outside ALT_HOLD's hold band "
+                                 f"{band[0]:.0f}..{band[1]:.0f} us: ALT_HOLD would climb or sink; the vehicle "
+                                 f"stays in GUIDED")
+
+    async def _land(self) -> dict:
+        """LAND and wait for the disarm; a second signal (Ctrl-C again) ends the wait, not the landing."""
+        from sitl_ctl.link.ardupilot_flight import land
+
+        v = self.link.vehicle
+        if v is None or not v.armed:
+            return {}  # nothing to land (never armed, or refused to)
+        if not v.is_ardupilot:
+            return {"disarmed": False, "note": "--land is ArduCopter's LAND mode; not sent"}
+        self._notice("land: LAND, waiting for the touchdown and disarm (Ctrl-C again stops waiting)")
+        try:
+            return await land(self.link, self.opts.land_timeout_s, abort=lambda: self.signals >= 2)
+        except Exception as exc:  # a dead link: the vehicle is in whatever mode it was
+            return {"disarmed": False, "note": f"LAND not sent: {type(exc).__name__}: {exc}"}
+
+    def _on_signal(self, reason: EndReason, detail: str) -> None:
+        self.signals += 1
+        self.stop(reason, detail)
+
     async def _set_params(self, values: dict) -> None:
         """PARAM_SET each and wait for the echo, without blocking the loop."""
         from sitl_ctl.link.connection import mavlink
@@ -648,7 +719,7 @@ class Session:
         for sig, reason in ((signal.SIGINT, EndReason.SIGINT), (signal.SIGTERM, EndReason.SIGTERM),
                             (signal.SIGHUP, EndReason.SIGHUP), (signal.SIGQUIT, EndReason.SIGQUIT)):
             try:
-                loop.add_signal_handler(sig, self.stop, reason, f"received {sig.name}")
+                loop.add_signal_handler(sig, self._on_signal, reason, f"received {sig.name}")
                 installed.append(sig)
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
@@ -716,6 +787,8 @@ class Session:
                 if self.link is not None and not self.link.closed and self.phase in (Phase.CONTROL, Phase.WAIT):
                     self.phase = Phase.RELEASE
                     await self._release()
+                if self.opts.land and self.link is not None and not self.link.closed:
+                    self.landing = await self._land()
             finally:
                 if reader_fd is not None:
                     try:
@@ -915,17 +988,41 @@ class Session:
                     self._ingest()
                     self._send(rel)
                     self.releases_sent += 1
+                if self.end_reason in (EndReason.HEARTBEAT_LOST, EndReason.STALE_STREAM):
+                    await self._release_until_heard(rel)
             if self._servo_restore:  # hand the motors back to the autopilot's mixer
                 await self._set_params(self._servo_restore)
         except Exception as exc:  # a dead link: nothing more can be sent
             self.detail += f" (release interrupted: {type(exc).__name__}: {exc})"
+
+    async def _release_until_heard(self, rel) -> None:
+        """The vehicle went silent, so the release may not have reached it: it sits in a
+        buffer (a frozen process, a stalled radio) and ArduCopter SITL drops what is buffered
+        on its TCP port when we close first. The vehicle would then fly our last sticks until
+        its RC_OVERRIDE_TIME runs out after it wakes. Keep releasing at 10 Hz until the
+        vehicle is heard again (then 0.5 s more), for at most ``silent_release_s``; a signal
+        ends this wait."""
+        t0 = time.monotonic()
+        t_end = t0 + self.opts.silent_release_s
+        heard = None
+        while time.monotonic() < t_end and self.signals == 0:
+            await asyncio.sleep(0.1)
+            self._ingest()
+            self._send(rel)
+            self.releases_sent += 1
+            if heard is None and self.newest_rx_s > t0:
+                heard = time.monotonic() - t0
+                t_end = min(t_end, time.monotonic() + 0.5)
+        self.detail += (f" (released again until the vehicle was heard, {heard:.1f} s later)" if heard is not None
+                        else f" (vehicle still silent after {time.monotonic() - t0:.1f} s more of releases)")
 
     def _write_summary(self, end_reason: str | None, detail: str, loop_summary: dict) -> None:
         """session.json, atomically (temp file + rename)."""
         path = self.log_dir / "session.json"
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text(json.dumps({"pipeline": self.cfg.to_dict(), "end_reason": end_reason, "detail": detail,
-                                   "loop": loop_summary, "preflight": self.preflight}, indent=2, default=str))
+                                   "loop": loop_summary, "preflight": self.preflight, "landing": self.landing},
+                                   indent=2, default=str))
         os.replace(tmp, path)
 
     def _finish(self) -> SessionResult:
@@ -961,4 +1058,4 @@ class Session:
         veh = self.link.vehicle.describe() if self.link is not None and self.link.vehicle is not None else ""
         return SessionResult(reason.value, self.detail, loop_summary, tracking, str(self.tlog_path),
                              str(self.runlog_path), str(self.log_dir), self.ticks, self.releases_sent, veh,
-                             self.cfg.to_dict(), self.preflight)
+                             self.cfg.to_dict(), self.preflight, self.landing)
