@@ -26,6 +26,7 @@ DATA = Path(__file__).parent / "data" / "control_fingerprint.json"
 HEAD = 8  # leading values kept per vector, to show where a difference is
 
 _RENAMED = {"nonfinite_input": "invalid_input"}
+_DA_RECORDED = {"invalid_input": "nonfinite"}  # DesiredAttitude's flag, under its recorded name
 
 
 def _vec(x) -> np.ndarray:
@@ -108,12 +109,14 @@ def _variants():
     ]
 
 
-def _law_and_step_cases(out: dict) -> None:
+def _law_and_step_cases(out: dict, kinds=None) -> None:
     from sitl_ctl.control.registry import build_controller
     from sitl_ctl.model.params import load_vehicle
 
     vehicle = load_vehicle()
     for vi, (kind, preset, opts) in enumerate(_variants()):
+        if kinds and kind not in kinds:
+            continue
         name = f"{kind}|{preset}|{opts.yaw_mode}|{opts.derivatives}|adapt={opts.adapt}"
         rng = np.random.default_rng(1000 + vi)
         ctl = build_controller(kind, vehicle, preset, opts)
@@ -153,7 +156,7 @@ def _attitude_cases(out: dict) -> None:
         da = desired_attitude(mu, md, mdd, 9.81, ug, float(rng.uniform(-3, 3)), float(rng.normal(0, 0.5)),
                               float(rng.normal(0, 0.5)), bool(i % 4 < 2), math.radians(float(rng.uniform(20, 80))))
         for k, v in da._asdict().items():
-            rec.setdefault(k, []).append(_vec(v))
+            rec.setdefault(_DA_RECORDED.get(k, k), []).append(_vec(v))
     out["desired_attitude"] = rec
 
 
@@ -188,10 +191,7 @@ def _continuous_four_step(out: dict) -> None:
     from sitl_ctl.control.registry import ControllerOptions, build_controller
     from sitl_ctl.model.params import load_vehicle
 
-    try:
-        from sitl_ctl.sim.continuous import simulate_four_step_rk4 as run
-    except ImportError:
-        from sitl_ctl.control.four_step import simulate_continuous as run
+    from sitl_ctl.sim.continuous import simulate_four_step_rk4 as run
     vehicle = load_vehicle()
     ctl = build_controller("four-step", vehicle, "thesis-4step-sim", ControllerOptions(mode="continuous"))
     x0 = np.zeros(13)

@@ -292,9 +292,9 @@ def test_thesis_form_is_singular_where_the_guard_acts():
 
 def test_nonfinite_input_gives_level_and_flag():
     da = att.desired_attitude([math.nan, 0.0, 0.0], g=G)
-    assert da.nonfinite and np.allclose(da.q_d, [1, 0, 0, 0]) and da.u_t == G
+    assert da.invalid_input and np.allclose(da.q_d, [1, 0, 0, 0]) and da.u_t == G
     da = att.desired_attitude([0.0, 0.0, 0.0], [math.inf, 0, 0], g=G)
-    assert da.nonfinite
+    assert da.invalid_input
 
 
 finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)

@@ -17,6 +17,7 @@ from sitl_ctl.model.dynamics import derivative
 from sitl_ctl.model.params import load_vehicle
 from sitl_ctl.params import ParamError
 from sitl_ctl.records import ReferenceSample, VehicleState
+from sitl_ctl.sim.continuous import simulate_four_step_rk4
 
 VEH = load_vehicle()
 
@@ -166,7 +167,7 @@ def test_sim_preset_tracks_a_step_in_continuous_time():
     ctl = make("thesis-4step-sim", mode="continuous")
     x0 = np.zeros(13)
     x0[6] = 1.0
-    log, x, th, ok = fs.simulate_continuous(ctl, x0, 3.0, 1e-4, log_every=100, step_from=[0, 0, 0],
+    log, x, th, ok = simulate_four_step_rk4(ctl, x0, 3.0, 1e-4, log_every=100, step_from=[0, 0, 0],
                                             step_to=[0.5, -0.3, -0.2], step_t0_s=0.5, step_duration_s=1.0)
     assert ok
     np.testing.assert_allclose(x[0:3], [0.5, -0.3, -0.2], atol=1e-4)
@@ -179,7 +180,7 @@ def test_sim_preset_converges_from_an_initial_error():
     x0 = np.zeros(13)
     x0[6] = 1.0
     x0[0:3] = [0.04, -0.03, 0.02]
-    log, x, th, ok = fs.simulate_continuous(ctl, x0, 2.0, 1e-5, log_every=1000, step_from=[0, 0, 0],
+    log, x, th, ok = simulate_four_step_rk4(ctl, x0, 2.0, 1e-5, log_every=1000, step_from=[0, 0, 0],
                                             step_to=[0, 0, 0])
     assert ok
     assert log["e1_norm"][-1] < 0.25 * log["e1_norm"][0]
@@ -197,7 +198,7 @@ def test_bounded_errors_and_estimates_4_82(seed):
     ctl = build_controller("four-step", VEH, "thesis-4step-sim", ControllerOptions(mode="continuous"),
                            overrides={"I_hat0": tuple(VEH.inertia * rng.uniform(0.7, 1.3, size=3))})
     x0 = random_x(rng, pos=0.03, vel=0.03, ang=0.03, rate=0.05)
-    log, x, th, ok = fs.simulate_continuous(ctl, x0, 0.4, 2e-6, log_every=2500, step_from=[0, 0, 0],
+    log, x, th, ok = simulate_four_step_rk4(ctl, x0, 0.4, 2e-6, log_every=2500, step_from=[0, 0, 0],
                                             step_to=[0, 0, 0])
     assert ok and np.all(np.isfinite(x)) and np.all(np.isfinite(th))
     e0 = log["e1_norm"][0]
@@ -218,7 +219,7 @@ def test_section_4_4_inertia_jump_during_a_step():
         ctl = make("thesis-4step-sim", mode="continuous", adapt=adapt)
         x0 = np.zeros(13)
         x0[6] = 1.0
-        log, x, th, ok = fs.simulate_continuous(ctl, x0, 4.0, 1e-4, log_every=100, step_from=[0, 0, 0],
+        log, x, th, ok = simulate_four_step_rk4(ctl, x0, 4.0, 1e-4, log_every=100, step_from=[0, 0, 0],
                                                 step_to=[0.5, 0, 0], step_t0_s=0.5, step_duration_s=1.0,
                                                 inertia_after=[2.0, 2.0, 2.0], t_jump_s=1.0)
         results[adapt] = (log, ok)

@@ -44,15 +44,14 @@ def _ref_into(t, R, w, z, out):
 
 
 @jit
-def _stage(t, z, inertia, gv, tilt, R, w, zz, filt, refbuf, zd):
-    """d/dt [x, theta] with the law evaluated here; returns the kernel output."""
+def _stage(t, z, inertia, P, R, w, zz, mem, refbuf, zd):
+    """d/dt [x, theta] with the law evaluated here; returns the kernel's output record."""
     _ref_into(t, R, w, zz, refbuf)
     x = z[:13]
     th = z[13:]
     o = ts.two_step_kernel(t, x[0:3], x[3:6], x[6:10], x[10:13], refbuf[0], refbuf[1], refbuf[2],
-                           refbuf[3], refbuf[4], 0.0, 0.0, 0.0, th, gv, M, G, math.nan, False,
-                           tilt, True, filt)
-    thrust = o[ts.O_T]
+                           refbuf[3], refbuf[4], 0.0, 0.0, 0.0, math.nan, th, P, mem, 0.0)[0]
+    thrust = o.thrust_n
     q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
     w1, w2, w3 = x[10], x[11], x[12]
     b1 = 2 * (q1 * q3 + q0 * q2)
@@ -67,17 +66,17 @@ def _stage(t, z, inertia, gv, tilt, R, w, zz, filt, refbuf, zd):
     zd[7] = 0.5 * (q0 * w1 + q2 * w3 - q3 * w2)
     zd[8] = 0.5 * (q0 * w2 + q3 * w1 - q1 * w3)
     zd[9] = 0.5 * (q0 * w3 + q1 * w2 - q2 * w1)
-    zd[10] = ((iy - iz) * w2 * w3 + o[ts.O_TAU]) / ix  # (4.4)
-    zd[11] = ((iz - ix) * w1 * w3 + o[ts.O_TAU + 1]) / iy
-    zd[12] = ((ix - iy) * w1 * w2 + o[ts.O_TAU + 2]) / iz
+    zd[10] = ((iy - iz) * w2 * w3 + o.torque_nm[0]) / ix  # (4.4)
+    zd[11] = ((iz - ix) * w1 * w3 + o.torque_nm[1]) / iy
+    zd[12] = ((ix - iy) * w1 * w2 + o.torque_nm[2]) / iz
     for i in range(6):
-        zd[13 + i] = o[ts.O_THD + i]
+        zd[13 + i] = o.theta_dot[i]
     return o
 
 
 @jit
-def _run(x0, theta0, inertia, dt, n, gv, tilt, R, w, zz, law_sign):
-    filt = np.zeros(ts.FILT_SIZE)
+def _run(x0, theta0, inertia, dt, n, P, R, w, zz, law_sign):
+    mem = np.zeros(1, dtype=ts.TwoStepMemory)
     refbuf = np.zeros((5, 3))
     z = np.concatenate((x0, theta0))
     k1, k2, k3, k4 = np.empty(19), np.empty(19), np.empty(19), np.empty(19)
@@ -86,16 +85,15 @@ def _run(x0, theta0, inertia, dt, n, gv, tilt, R, w, zz, law_sign):
     flags = 0.0
     t = 0.0
     for k in range(n + 1):
-        o = _stage(t, z, inertia, gv, tilt, R, w, zz, filt, refbuf, k1)
-        flags = max(flags, o[ts.O_TILT], o[ts.O_FZ_GUARD], o[ts.O_NONFINITE])
-        Vs[k] = ts.lyapunov_kernel(o[ts.O_E1:ts.O_E1 + 3], o[ts.O_E2:ts.O_E2 + 3],
-                                   o[ts.O_QE:ts.O_QE + 4], o[ts.O_WE:ts.O_WE + 3], z[13:], gv, inertia)
+        o = _stage(t, z, inertia, P, R, w, zz, mem, refbuf, k1)
+        flags = max(flags, o.tilt_limited, o.assumption1_guard, o.invalid_input)
+        Vs[k] = ts.lyapunov_kernel(o.e1, o.e2, o.q_e, o.omega_e, z[13:], P[0], inertia)
         ihat[k] = z[16:19]
         if k == n:
             break
-        _stage(t + dt / 2, z + dt / 2 * k1, inertia, gv, tilt, R, w, zz, filt, refbuf, k2)
-        _stage(t + dt / 2, z + dt / 2 * k2, inertia, gv, tilt, R, w, zz, filt, refbuf, k3)
-        _stage(t + dt, z + dt * k3, inertia, gv, tilt, R, w, zz, filt, refbuf, k4)
+        _stage(t + dt / 2, z + dt / 2 * k1, inertia, P, R, w, zz, mem, refbuf, k2)
+        _stage(t + dt / 2, z + dt / 2 * k2, inertia, P, R, w, zz, mem, refbuf, k3)
+        _stage(t + dt, z + dt * k3, inertia, P, R, w, zz, mem, refbuf, k4)
         for i in range(6):  # law_sign = 1: the thesis's laws; a mutation otherwise
             k1[13 + i] *= law_sign[i]
             k2[13 + i] *= law_sign[i]
@@ -112,8 +110,10 @@ def _run(x0, theta0, inertia, dt, n, gv, tilt, R, w, zz, law_sign):
 def run(ctrl, x0, theta0, inertia, dt, n, ref=circle_ref, law_sign=(1.0,) * 6):
     """RK4 on z = [x, theta] with the law at every stage; V and I^ at each step, flags."""
     R, w = (0.0, 1.0) if ref is hover_ref else (0.5, 1.0)
+    P = ctrl._P.copy()  # the thesis form: thrust commanded, q_d3 = 0, exact derivatives, adapting
+    P["use_yaw"], P["exact"], P["adapt"] = False, True, True
     return _run(np.asarray(x0, float), np.asarray(theta0, float), np.asarray(inertia, float),
-                dt, n, ctrl._gv, ctrl._tilt, R, w, -1.0, np.asarray(law_sign, float))
+                dt, n, P, R, w, -1.0, np.asarray(law_sign, float))
 
 
 def initial(rng, perr, ref=circle_ref, att_err=0.01):

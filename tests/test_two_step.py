@@ -114,11 +114,11 @@ def _trajectory(c, x0, ref_fn, dt, n, thrust_n=None):
         q, w = s.q, s.omega_rad_s
         xd = np.empty(13)
         xd[0:3] = x[3:6]
-        xd[3:6] = G * E3 - o[ts.O_T] / M * R_bi(q) @ E3
+        xd[3:6] = G * E3 - o["thrust_n"][0] / M * R_bi(q) @ E3
         xd[6] = -0.5 * q[1:] @ w
         xd[7:10] = 0.5 * (q[0] * w + np.cross(q[1:], w))
         I = VEH.inertia
-        xd[10:13] = (-np.cross(w, I * w) + o[ts.O_TAU:ts.O_TAU + 3]) / I
+        xd[10:13] = (-np.cross(w, I * w) + o["torque_nm"][0]) / I
         return xd, o
 
     xs, outs, t, x = [], [], 0.0, x0.copy()
@@ -131,7 +131,7 @@ def _trajectory(c, x0, ref_fn, dt, n, thrust_n=None):
         k4, _ = f(t + dt, x + dt * k3)
         x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         t += dt
-    return np.array(xs), np.array(outs)
+    return np.array(xs), np.concatenate(outs)  # the kernel's output records, one per step
 
 
 def _circle(t, R=0.8, w=1.2, yaw_rate=0.4):
@@ -157,11 +157,11 @@ def test_exact_derivatives_against_finite_differences_along_a_trajectory(preset,
     x0[6:10] = [1.0, 0.0, 0.0, 0.0]
     dt = 1e-3 if preset == "2step-sampled" else 1e-4  # the published gains are stiff
     xs, outs = _trajectory(c, x0, _circle, dt, 400, thrust)
-    wa = outs[:, ts.O_WA:ts.O_WA + 3]
-    wad = outs[:, ts.O_WA_DOT:ts.O_WA_DOT + 3]
+    wa = outs["omega_alpha"]
+    wad = outs["omega_alpha_dot"]
     fd = (wa[2:] - wa[:-2]) / (2 * dt)
     # compare where the tilt limit does not switch between neighbours (a kink there)
-    tl = outs[:, ts.O_TILT]
+    tl = outs["tilt_limited"]
     same = (tl[2:] == tl[1:-1]) & (tl[:-2] == tl[1:-1])
     assert same.sum() > 300
     if opts.get("max_tilt_deg"):
@@ -183,7 +183,7 @@ def test_filtered_derivative_tracks_the_exact_one_on_a_smooth_path():
         o = filt.step(s.t_s, s, _circle(s.t_s), 2.5e-3)
         wad_f.append(o.internals["omega_alpha_dot"])
     wad_f = np.array(wad_f)[400:]
-    wad_e = outs[400:, ts.O_WA_DOT:ts.O_WA_DOT + 3]
+    wad_e = outs["omega_alpha_dot"][400:]
     # a first-order filter of 20 ms lags, so compare loosely
     assert np.abs(wad_f - wad_e).max() < 0.2 * np.abs(wad_e).max() + 0.05
 
@@ -269,7 +269,7 @@ def test_thrust_from_outside_shapes_only_horizontal():
 # ------------------------------------------------------------------------------ no NaN ever
 
 
-def test_nonfinite_input_gives_safe_output_and_flag():
+def test_invalid_input_gives_safe_output_and_flag():
     c = _ctrl("2step-sampled")
     ref = ReferenceSample.hold(0.0, (0.0, 0.0, -1.0))
     good = VehicleState.hover(0.0, (0.0, 0.0, -1.0))
@@ -282,16 +282,16 @@ def test_nonfinite_input_gives_safe_output_and_flag():
     th0 = c.theta.copy()
     for s in bads:
         out = c.step(0.0, s, ref, 0.01)
-        assert out.internals["nonfinite_input"] == 1.0
+        assert out.internals["invalid_input"] == 1.0
         assert out.thrust_n == pytest.approx(M * G)
         assert np.all(out.torque_nm == 0) and np.allclose(out.q_d, [1, 0, 0, 0])
     assert np.array_equal(c.theta, th0)  # a bad sample does not move theta
     out = c.step(0.0, good, ReferenceSample(0.0, np.full(3, math.nan), *np.zeros((4, 3))), 0.01)
-    assert out.internals["nonfinite_input"] == 1.0
+    assert out.internals["invalid_input"] == 1.0
     out = c.step(0.0, good, ref, 0.01, thrust_n=math.nan)
-    assert out.internals["nonfinite_input"] == 1.0 and out.thrust_n == pytest.approx(M * G)
+    assert out.internals["invalid_input"] == 1.0 and out.thrust_n == pytest.approx(M * G)
     out, d = c.law(0.0, good, ref, np.full(6, math.nan))
-    assert out.internals["nonfinite_input"] == 1.0 and np.all(d == 0)
+    assert out.internals["invalid_input"] == 1.0 and np.all(d == 0)
 
 
 big = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)

@@ -44,7 +44,7 @@ Choices where the thesis is silent or singular (docs/thesis-notes.md):
   horizontal part, limited to u_t sin(max_tilt), and the vertical part is what is left:
   f_z = sqrt(u_t^2 - |f_h|^2). The throttle's own derivatives are unknown and taken as zero.
   A throttle below ``UT_MIN_M_S2`` gives the level attitude.
-- Non-finite input: level Q_d, zero rates, u_t = g (hover), and the ``nonfinite`` flag.
+- Non-finite input: level Q_d, zero rates, u_t = g (hover), and the ``invalid_input`` flag.
 """
 from __future__ import annotations
 
@@ -73,7 +73,6 @@ __all__ = [
     "DesiredAttitude",
     "desired_attitude",
     "desired_attitude_kernel",
-    "DA_SIZE",
 ]
 
 # Assumption-1 guard: f_z = g - mu_d3 is kept >= this (m/s^2); see the module docstring.
@@ -268,14 +267,23 @@ def W_dot(u_t, u_t_dot, q, qd, qe, qed):
 # Fast path: Q_d and its derivatives through guard, tilt limit and yaw (jets)
 # ---------------------------------------------------------------------------------------
 
-# Layout of desired_attitude_kernel's output.
-DA_QD, DA_QD_DOT, DA_QD_DDOT = 0, 4, 8
-DA_OMEGA_D, DA_OMEGA_D_DOT = 12, 15
-DA_UT, DA_UT_DOT, DA_UT_DDOT = 18, 19, 20
-DA_MU_EFF = 21
-DA_MU_EFF_DOT = 24
-DA_TILT_LIMITED, DA_FZ_GUARD, DA_THRUST_FLOOR, DA_NONFINITE = 27, 28, 29, 30
-DA_SIZE = 31
+class DesiredAttitude(NamedTuple):
+    """What ``desired_attitude_kernel`` returns (NED, body rates in the desired body frame)."""
+
+    q_d: np.ndarray  # (4,) Q_d
+    q_d_dot: np.ndarray  # (4,)
+    q_d_ddot: np.ndarray  # (4,)
+    omega_d: np.ndarray  # (3,) rad/s, (D.1)/(D.14)
+    omega_d_dot: np.ndarray  # (3,) rad/s^2
+    u_t: float  # T/m, m/s^2 (D.3); the given one when thrust comes from outside
+    u_t_dot: float
+    u_t_ddot: float
+    mu_d_eff: np.ndarray  # (3,) the acceleration Q_d and T realise (= mu_d when no limit acts)
+    mu_d_eff_dot: np.ndarray  # (3,)
+    tilt_limited: bool
+    fz_guard: bool  # Assumption-1 guard active
+    thrust_floor: bool  # given thrust below UT_MIN_M_S2: level attitude
+    invalid_input: bool  # non-finite input: level attitude, hover thrust
 
 
 @jit
@@ -313,22 +321,21 @@ def _vec_of_2conj_mul(a0, a1, a2, a3, b0, b1, b2, b3):
 @jit
 def desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate, yaw_acc,
                             use_yaw, max_tilt_rad):
-    """Q_d, its derivatives, omega_d, omega_d', u_t and derivatives; layout DA_*.
+    """Q_d, its derivatives, omega_d, omega_d', u_t and derivatives: a DesiredAttitude.
 
     ``u_given`` NaN: thrust commanded, u_t = ||g e3 - mu_d|| (D.3) (after the guard);
     otherwise the given u_t = T/m (thrust from outside; u_t' = u_t'' = 0).
     ``max_tilt_rad`` must be in (0, pi/2).
     """
-    out = np.zeros(DA_SIZE)
     ok = math.isfinite(g) and math.isfinite(yaw) and math.isfinite(yaw_rate) and math.isfinite(yaw_acc)
     for i in range(3):
         ok = ok and math.isfinite(mu_d[i]) and math.isfinite(mu_d_dot[i]) and math.isfinite(mu_d_ddot[i])
     if not ok:
-        out[DA_QD] = 1.0
-        out[DA_UT] = g if math.isfinite(g) else 9.81
-        out[DA_MU_EFF + 2] = 0.0
-        out[DA_NONFINITE] = 1.0
-        return out
+        level = np.zeros(4)
+        level[0] = 1.0
+        return DesiredAttitude(level, np.zeros(4), np.zeros(4), np.zeros(3), np.zeros(3),
+                               g if math.isfinite(g) else 9.81, 0.0, 0.0, np.zeros(3), np.zeros(3),
+                               False, False, False, True)
     commanded = math.isnan(u_given)
 
     # Specific thrust f = g e3 - mu_d in NED, jets (value, ', '').
@@ -352,20 +359,20 @@ def desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate
     hx, hxd, hxdd = a1 + a2, a1d + a2d, a1dd + a2dd
     hy, hyd, hydd = a3 + a4, a3d + a4d, a3dd + a4dd
 
-    tilt_limited = 0.0
-    fz_guard = 0.0
-    thrust_floor = 0.0
+    tilt_limited = False
+    fz_guard = False
+    thrust_floor = False
     if commanded:
         fz, fzd, fzdd = g - mu_d[2], -mu_d_dot[2], -mu_d_ddot[2]
         if fz < FZ_MIN_M_S2:  # Assumption 1 guard
             fz, fzd, fzdd = FZ_MIN_M_S2, 0.0, 0.0
-            fz_guard = 1.0
+            fz_guard = True
         lim = fz * math.tan(max_tilt_rad)
         limd = fzd * math.tan(max_tilt_rad)
         limdd = fzdd * math.tan(max_tilt_rad)
         r2 = hx * hx + hy * hy
         if r2 > lim * lim:  # shrink the horizontal part to the max tilt
-            tilt_limited = 1.0
+            tilt_limited = True
             r, rd, rdd = _norm2_jet(hx, hy, hxd, hyd, hxdd, hydd)
             # k = lim / r and its derivatives
             k = lim / r
@@ -378,11 +385,11 @@ def desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate
         if not (ut > UT_MIN_M_S2):
             ut = UT_MIN_M_S2
             hx, hxd, hxdd, hy, hyd, hydd = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-            thrust_floor = 1.0
+            thrust_floor = True
         lim = ut * math.sin(max_tilt_rad)
         r2 = hx * hx + hy * hy
         if r2 > lim * lim:
-            tilt_limited = 1.0
+            tilt_limited = True
             r, rd, rdd = _norm2_jet(hx, hy, hxd, hyd, hxdd, hydd)
             k = lim / r
             kd = -k * rd / r
@@ -422,6 +429,9 @@ def desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate
     qtd = np.array([q0d, q1d, q2d, 0.0])
     qtdd = np.array([q0dd, q1dd, q2dd, 0.0])
 
+    q_d = np.empty(4)
+    q_d_dot = np.empty(4)
+    q_d_ddot = np.empty(4)
     if use_yaw:
         ch, sh = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
         qz = np.array([ch, 0.0, 0.0, sh])
@@ -429,62 +439,42 @@ def desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate
         qzdd = np.array([-0.5 * yaw_acc * sh - 0.25 * yaw_rate * yaw_rate * ch, 0.0, 0.0,
                          0.5 * yaw_acc * ch - 0.25 * yaw_rate * yaw_rate * sh])
         tmp = np.empty(12)
-        _qmul_into(qz, qt, out, DA_QD)  # Q_d = Q_z ⊙ Q_tilt
+        _qmul_into(qz, qt, q_d, 0)  # Q_d = Q_z ⊙ Q_tilt
         _qmul_into(qzd, qt, tmp, 0)
         _qmul_into(qz, qtd, tmp, 4)
         for i in range(4):
-            out[DA_QD_DOT + i] = tmp[i] + tmp[4 + i]
+            q_d_dot[i] = tmp[i] + tmp[4 + i]
         _qmul_into(qzdd, qt, tmp, 0)
         _qmul_into(qzd, qtd, tmp, 4)
         _qmul_into(qz, qtdd, tmp, 8)
         for i in range(4):
-            out[DA_QD_DDOT + i] = tmp[i] + 2.0 * tmp[4 + i] + tmp[8 + i]
+            q_d_ddot[i] = tmp[i] + 2.0 * tmp[4 + i] + tmp[8 + i]
     else:
         for i in range(4):
-            out[DA_QD + i] = qt[i]
-            out[DA_QD_DOT + i] = qtd[i]
-            out[DA_QD_DDOT + i] = qtdd[i]
+            q_d[i] = qt[i]
+            q_d_dot[i] = qtd[i]
+            q_d_ddot[i] = qtdd[i]
 
-    a0, a1_, a2_, a3_ = out[DA_QD], out[DA_QD + 1], out[DA_QD + 2], out[DA_QD + 3]
+    a0, a1_, a2_, a3_ = q_d[0], q_d[1], q_d[2], q_d[3]
     # omega_d = vec(2 Q_d^-1 ⊙ Q_d') (D.1); omega_d' = vec(2 Q_d^-1 ⊙ Q_d'') (module docstring)
-    wx, wy, wz = _vec_of_2conj_mul(a0, a1_, a2_, a3_, out[DA_QD_DOT], out[DA_QD_DOT + 1],
-                                   out[DA_QD_DOT + 2], out[DA_QD_DOT + 3])
-    out[DA_OMEGA_D], out[DA_OMEGA_D + 1], out[DA_OMEGA_D + 2] = wx, wy, wz
-    wx, wy, wz = _vec_of_2conj_mul(a0, a1_, a2_, a3_, out[DA_QD_DDOT], out[DA_QD_DDOT + 1],
-                                   out[DA_QD_DDOT + 2], out[DA_QD_DDOT + 3])
-    out[DA_OMEGA_D_DOT], out[DA_OMEGA_D_DOT + 1], out[DA_OMEGA_D_DOT + 2] = wx, wy, wz
-    out[DA_UT], out[DA_UT_DOT], out[DA_UT_DDOT] = u, ud, udd
+    omega_d = np.empty(3)
+    omega_d_dot = np.empty(3)
+    omega_d[0], omega_d[1], omega_d[2] = _vec_of_2conj_mul(a0, a1_, a2_, a3_, q_d_dot[0], q_d_dot[1],
+                                                           q_d_dot[2], q_d_dot[3])
+    omega_d_dot[0], omega_d_dot[1], omega_d_dot[2] = _vec_of_2conj_mul(a0, a1_, a2_, a3_, q_d_ddot[0],
+                                                                       q_d_ddot[1], q_d_ddot[2], q_d_ddot[3])
 
     # mu_d_eff = g e3 - f, back in NED: f_ned = R_z(psi) f_r (x = c xr - s yr, y = s xr + c yr)
-    out[DA_MU_EFF] = -(c * hx - s * hy)
-    out[DA_MU_EFF + 1] = -(s * hx + c * hy)
-    out[DA_MU_EFF + 2] = g - fz
-    out[DA_MU_EFF_DOT] = -(cd * hx + c * hxd - sd * hy - s * hyd)
-    out[DA_MU_EFF_DOT + 1] = -(sd * hx + s * hxd + cd * hy + c * hyd)
-    out[DA_MU_EFF_DOT + 2] = -fzd
-    out[DA_TILT_LIMITED] = tilt_limited
-    out[DA_FZ_GUARD] = fz_guard
-    out[DA_THRUST_FLOOR] = thrust_floor
-    return out
-
-
-class DesiredAttitude(NamedTuple):
-    """What ``desired_attitude`` returns (NED, body rates in the desired body frame)."""
-
-    q_d: np.ndarray  # (4,) Q_d
-    q_d_dot: np.ndarray  # (4,)
-    q_d_ddot: np.ndarray  # (4,)
-    omega_d: np.ndarray  # (3,) rad/s, (D.1)/(D.14)
-    omega_d_dot: np.ndarray  # (3,) rad/s^2
-    u_t: float  # T/m, m/s^2 (D.3); the given one when thrust comes from outside
-    u_t_dot: float
-    u_t_ddot: float
-    mu_d_eff: np.ndarray  # (3,) the acceleration Q_d and T realise (= mu_d when no limit acts)
-    mu_d_eff_dot: np.ndarray  # (3,)
-    tilt_limited: bool
-    fz_guard: bool  # Assumption-1 guard active
-    thrust_floor: bool  # given thrust below UT_MIN_M_S2: level attitude
-    nonfinite: bool  # non-finite input: level attitude, hover thrust
+    mu_eff = np.empty(3)
+    mu_eff_dot = np.empty(3)
+    mu_eff[0] = -(c * hx - s * hy)
+    mu_eff[1] = -(s * hx + c * hy)
+    mu_eff[2] = g - fz
+    mu_eff_dot[0] = -(cd * hx + c * hxd - sd * hy - s * hyd)
+    mu_eff_dot[1] = -(sd * hx + s * hxd + cd * hy + c * hyd)
+    mu_eff_dot[2] = -fzd
+    return DesiredAttitude(q_d, q_d_dot, q_d_ddot, omega_d, omega_d_dot, u, ud, udd, mu_eff, mu_eff_dot,
+                           tilt_limited, fz_guard, thrust_floor, False)
 
 
 def desired_attitude(mu_d, mu_d_dot=None, mu_d_ddot=None, g: float = 9.81,
@@ -499,12 +489,5 @@ def desired_attitude(mu_d, mu_d_dot=None, mu_d_ddot=None, g: float = 9.81,
     md = z if mu_d_dot is None else np.asarray(mu_d_dot, dtype=float)
     mdd = z if mu_d_ddot is None else np.asarray(mu_d_ddot, dtype=float)
     ug = math.nan if u_given is None else float(u_given)
-    o = desired_attitude_kernel(mu_d, md, mdd, float(g), ug, float(yaw), float(yaw_rate),
-                                float(yaw_acc), bool(use_yaw), float(max_tilt_rad))
-    return DesiredAttitude(
-        o[DA_QD:DA_QD + 4].copy(), o[DA_QD_DOT:DA_QD_DOT + 4].copy(),
-        o[DA_QD_DDOT:DA_QD_DDOT + 4].copy(), o[DA_OMEGA_D:DA_OMEGA_D + 3].copy(),
-        o[DA_OMEGA_D_DOT:DA_OMEGA_D_DOT + 3].copy(), float(o[DA_UT]), float(o[DA_UT_DOT]),
-        float(o[DA_UT_DDOT]), o[DA_MU_EFF:DA_MU_EFF + 3].copy(),
-        o[DA_MU_EFF_DOT:DA_MU_EFF_DOT + 3].copy(), bool(o[DA_TILT_LIMITED]),
-        bool(o[DA_FZ_GUARD]), bool(o[DA_THRUST_FLOOR]), bool(o[DA_NONFINITE]))
+    return desired_attitude_kernel(mu_d, md, mdd, float(g), ug, float(yaw), float(yaw_rate),
+                                   float(yaw_acc), bool(use_yaw), float(max_tilt_rad))

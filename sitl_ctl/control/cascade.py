@@ -37,15 +37,17 @@ from typing import Mapping
 import numpy as np
 
 from sitl_ctl._jit import jit
-from sitl_ctl.control.domain import out_of_domain
+from sitl_ctl.control.common import Inputs, YawMode, thrust_arg, yaw_mode_of
+from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qinv, qmul
 from sitl_ctl.model.params import VehicleParams
-from sitl_ctl.params import from_mapping, require
+from sitl_ctl.params import ParamError, from_mapping, require
 from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
 
 __all__ = ["CascadeGains", "CascadeController", "build", "rotation_to_q", "attitude_from_zb_yaw",
-           "limit_tilt", "cascade_kernel"]
+           "limit_tilt", "cascade_kernel", "CascadeParams", "CascadeMemory", "CascadeOutput",
+           "safe_output_into", "baseline_output"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,7 +199,6 @@ def _clip(x, lim):
     return x
 
 
-# gains vector layout (see CascadeController._pack)
 @jit
 def _lpf_alpha(dt, cutoff_hz):
     """Discrete first-order low-pass coefficient dt / (dt + RC), RC = 1/(2 pi f_c); 1 when dt = 0."""
@@ -207,43 +208,80 @@ def _lpf_alpha(dt, cutoff_hz):
     return 1.0
 
 
-@jit
-def cascade_kernel(p, v, q, w, p_d, v_d, a_d, yaw_d, yaw_rate_d, thrust_given, K, S, dt,
-                   mass, g, J, tan_max, prime):
-    """One evaluation of the cascade. ``S`` (18,) is the shell state [i_v(3), d_v(3),
-    i_w(3), d_w(3), e_v_prev(3), e_w_prev(3)]; with dt > 0 the returned state is advanced.
-    ``prime`` (first step after reset) takes the previous errors equal to the current ones,
-    so the D terms do not kick.
+# The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
+CascadeParams = np.dtype([
+    ("pos_p_xy", "f8"), ("pos_p_z", "f8"), ("max_speed_xy", "f8"), ("max_speed_z", "f8"),
+    ("vel_p_xy", "f8"), ("vel_i_xy", "f8"), ("vel_d_xy", "f8"), ("vel_p_z", "f8"), ("vel_i_z", "f8"),
+    ("vel_d_z", "f8"), ("vel_imax", "f8"), ("vel_d_filter_hz", "f8"),
+    ("att_p", "f8", 3), ("max_rate", "f8", 3), ("rate_p", "f8", 3), ("rate_i", "f8", 3), ("rate_d", "f8", 3),
+    ("rate_imax", "f8"), ("rate_d_filter_hz", "f8"),
+    ("J", "f8", 3),  # nominal inertia of the rate loop (kg m^2)
+    ("tan_max", "f8"), ("mass", "f8"), ("g", "f8"), ("use_yaw", "?"),
+])
+CascadeMemory = np.dtype([
+    ("i_vel", "f8", 3), ("d_vel", "f8", 3),  # velocity PID: integrator, filtered D
+    ("i_rate", "f8", 3), ("d_rate", "f8", 3),  # rate PID: integrator, filtered D
+    ("e_vel_prev", "f8", 3), ("e_rate_prev", "f8", 3),  # the previous step's errors (for D)
+    ("primed", "?"),  # False until the first step after reset: the D terms then do not kick
+])
+CascadeOutput = np.dtype([
+    ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4), ("omega_cmd", "f8", 3),
+    ("mu_d", "f8", 3),  # the acceleration the limited thrust vector realises
+    ("tilt_limited", "f8"), ("i_vel", "f8", 3), ("i_rate", "f8", 3),
+    ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]
+])
 
-    Returns (out (18,), S_new (18,)): out = [T, tau(3), q_d(4), w_t(3), a_t(3), tilt_limited,
-    ok, ...]."""
-    S = S.copy()
-    S_new = S.copy()
-    out = np.zeros(18)
+
+def make_params(g: CascadeGains, J: np.ndarray, tan_max: float, mass: float, grav: float, use_yaw: bool) -> np.ndarray:
+    P = np.zeros(1, dtype=CascadeParams)
+    r = P[0]
+    for name in CascadeGains.__dataclass_fields__:
+        if name != "inertia_nominal_kg_m2":
+            r[name] = getattr(g, name)
+    r["J"], r["tan_max"], r["mass"], r["g"], r["use_yaw"] = J, tan_max, mass, grav, use_yaw
+    return P
+
+
+@jit
+def _cascade(r, x, P, M, dt, S_new):
+    """One evaluation of the cascade into ``r``; the advanced PID state into ``S_new`` (a copy
+    of ``M`` on entry; with dt = 0 it stays that). ``x`` the Inputs (finite, unit Q)."""
+    p, v, q, w, p_d, v_d, a_d = x.p, x.v, x.q, x.omega, x.p_d, x.v_d, x.a_d
+    if P.use_yaw:
+        yaw_d, yaw_rate_d = x.yaw, x.yaw_rate
+    else:  # App. C's q_d3 = 0 amounts to psi_d = 0 near level flight
+        yaw_d, yaw_rate_d = 0.0, 0.0
+    thrust_given, mass, g, J, tan_max = x.thrust_n, P.mass, P.g, P.J, P.tan_max
+    prime = not M.primed
+    e_vel_prev = M.e_vel_prev.copy()
+    e_rate_prev = M.e_rate_prev.copy()
     # -- position P -> velocity target (AC_PosControl)
     vt = np.empty(3)
     for i in range(3):
-        kp = K[0] if i < 2 else K[1]
+        kp = P.pos_p_xy if i < 2 else P.pos_p_z
         vt[i] = v_d[i] + kp * (p_d[i] - p[i])
     vh = math.sqrt(vt[0] * vt[0] + vt[1] * vt[1])
-    vxy_max = K[2]
+    vxy_max = P.max_speed_xy
     if vh > vxy_max:
         vt[0] *= vxy_max / vh
         vt[1] *= vxy_max / vh
-    vt[2] = _clip(vt[2], K[3])
+    vt[2] = _clip(vt[2], P.max_speed_z)
     # -- velocity PID -> acceleration target
     at = np.empty(3)
-    alpha_v = _lpf_alpha(dt, K[11])
+    alpha_v = _lpf_alpha(dt, P.vel_d_filter_hz)
     for i in range(3):
-        kp, ki, kd = (K[4], K[5], K[6]) if i < 2 else (K[7], K[8], K[9])
+        if i < 2:
+            kp, ki, kd = P.vel_p_xy, P.vel_i_xy, P.vel_d_xy
+        else:
+            kp, ki, kd = P.vel_p_z, P.vel_i_z, P.vel_d_z
         e = vt[i] - v[i]
         if prime:
-            S[12 + i] = e
+            e_vel_prev[i] = e
         if dt > 0.0:
-            S_new[i] = _clip(S[i] + ki * e * dt, K[10])
-            S_new[3 + i] = S[3 + i] + alpha_v * ((e - S[12 + i]) / dt - S[3 + i])
-            S_new[12 + i] = e
-        at[i] = a_d[i] + kp * e + S_new[i] + kd * S_new[3 + i]
+            S_new.i_vel[i] = _clip(M.i_vel[i] + ki * e * dt, P.vel_imax)
+            S_new.d_vel[i] = M.d_vel[i] + alpha_v * ((e - e_vel_prev[i]) / dt - M.d_vel[i])
+            S_new.e_vel_prev[i] = e
+        at[i] = a_d[i] + kp * e + S_new.i_vel[i] + kd * S_new.d_vel[i]
     # -- acceleration -> thrust direction and lean angles (limited)
     F = np.empty(3)
     F[0] = -at[0]
@@ -263,50 +301,78 @@ def cascade_kernel(p, v, q, w, p_d, v_d, a_d, yaw_d, yaw_rate_d, thrust_given, K
     Rq = R_ib(q)
     wt = np.empty(3)
     for i in range(3):
-        wt[i] = _clip(2.0 * K[12 + i] * sg * qe[1 + i] + yaw_rate_d * Rq[i, 2], K[15 + i])
+        wt[i] = _clip(2.0 * P.att_p[i] * sg * qe[1 + i] + yaw_rate_d * Rq[i, 2], P.max_rate[i])
     # -- rate PID -> angular acceleration -> torque through J_nom
-    tau = np.empty(3)
-    alpha_w = _lpf_alpha(dt, K[28])
+    alpha_w = _lpf_alpha(dt, P.rate_d_filter_hz)
     for i in range(3):
         e = wt[i] - w[i]
         if prime:
-            S[15 + i] = e
+            e_rate_prev[i] = e
         if dt > 0.0:
-            S_new[6 + i] = _clip(S[6 + i] + K[21 + i] * e * dt, K[27])
-            S_new[9 + i] = S[9 + i] + alpha_w * ((e - S[15 + i]) / dt - S[9 + i])
-            S_new[15 + i] = e
-        acc = K[18 + i] * e + S_new[6 + i] + K[24 + i] * S_new[9 + i]
-        tau[i] = J[i] * acc
-    out[0] = T
-    out[1:4] = tau
-    out[4:8] = qd
-    out[8:11] = wt
-    out[11] = -Fl[0]
-    out[12] = -Fl[1]
-    out[13] = g - Fl[2] if not pilot else at[2]
-    out[14] = 1.0 if limited else 0.0
-    return out, S_new
+            S_new.i_rate[i] = _clip(M.i_rate[i] + P.rate_i[i] * e * dt, P.rate_imax)
+            S_new.d_rate[i] = M.d_rate[i] + alpha_w * ((e - e_rate_prev[i]) / dt - M.d_rate[i])
+            S_new.e_rate_prev[i] = e
+        acc = P.rate_p[i] * e + S_new.i_rate[i] + P.rate_d[i] * S_new.d_rate[i]
+        r.torque_nm[i] = J[i] * acc
+    r.thrust_n = T
+    for i in range(4):
+        r.q_d[i] = qd[i]
+    for i in range(3):
+        r.omega_cmd[i] = wt[i]
+        r.i_vel[i] = S_new.i_vel[i]
+        r.i_rate[i] = S_new.i_rate[i]
+    r.mu_d[0] = -Fl[0]
+    r.mu_d[1] = -Fl[1]
+    r.mu_d[2] = g - Fl[2] if not pilot else at[2]
+    r.tilt_limited = 1.0 if limited else 0.0
 
 
-def _finite_state(state: VehicleState, ref: ReferenceSample) -> bool:
-    arrs = (state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, ref.p, ref.v, ref.a)
-    if not all(np.all(np.isfinite(a)) for a in arrs):
-        return False
-    if not (np.all(np.isfinite(ref.j)) and np.all(np.isfinite(ref.s))):
-        return False
-    n = float(np.linalg.norm(state.q)) if np.max(np.abs(state.q)) < 2.0 else math.inf
-    return (0.5 < n < 1.5 and math.isfinite(ref.yaw_rad) and math.isfinite(ref.yaw_rate_rad_s)
-            and out_of_domain(state, ref) is None)
+@jit
+def _finite_record(r, S):
+    ok = math.isfinite(r.thrust_n)
+    for i in range(3):
+        ok = (ok and math.isfinite(r.torque_nm[i]) and math.isfinite(r.omega_cmd[i]) and math.isfinite(r.mu_d[i])
+              and math.isfinite(S.i_vel[i]) and math.isfinite(S.d_vel[i]) and math.isfinite(S.i_rate[i])
+              and math.isfinite(S.d_rate[i]) and math.isfinite(S.e_vel_prev[i]) and math.isfinite(S.e_rate_prev[i]))
+    for i in range(4):
+        ok = ok and math.isfinite(r.q_d[i])
+    return ok
 
 
-def safe_output(t_s: float, mass_kg: float, g: float, q_now, thrust_n: float | None,
-                reason: str) -> ControlOutput:
-    """What a controller emits for non-finite input: level attitude, hover thrust, zero
-    torque, and the flag ``internals['invalid_input'] = 1`` (internals stay numeric for the
-    run log; ``reason`` is for the caller's message). The runtime decides what to do."""
-    T = mass_kg * g if thrust_n is None or not math.isfinite(thrust_n) else float(thrust_n)
-    return ControlOutput(t_s if math.isfinite(t_s) else 0.0, T, np.zeros(3), np.array([1.0, 0, 0, 0]),
-                         np.zeros(3), np.array([0.0, 0.0, 0.0]), {"invalid_input": 1.0})
+@jit
+def safe_output_into(r, thrust_n, mass, g, code):
+    """The safe output of a baseline (level Q_d, zero torque and rates, hover or given thrust)."""
+    r.q_d[0] = 1.0
+    r.thrust_n = thrust_n if math.isfinite(thrust_n) else mass * g
+    r.invalid_input = 1.0
+    r.reason = code
+
+
+@jit
+def cascade_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P, M, dt):
+    """Check, evaluate the cascade, and with dt > 0 advance the PID state M. ``theta`` is empty
+    (no adaptive estimate). Returns a CascadeOutput record (1,)."""
+    o = np.zeros(1, dtype=CascadeOutput)
+    r = o[0]
+    P0 = P[0]
+    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 0)
+    S = M.copy()
+    if code == VALID:
+        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        Q = np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+        x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
+        _cascade(r, x, P0, M[0], dt, S[0])
+        if not _finite_record(r, S[0]):  # never emit NaN
+            code = BAD_RESULT
+    if code != VALID:
+        o = np.zeros(1, dtype=CascadeOutput)
+        r = o[0]
+        safe_output_into(r, thrust_n, P0.mass, P0.g, code)
+        return o
+    if dt > 0.0:
+        M[0] = S[0]
+        M[0].primed = True
+    return o
 
 
 class CascadeController:
@@ -316,59 +382,49 @@ class CascadeController:
 
     def __init__(self, vehicle: VehicleParams, gains: CascadeGains, options: ControllerOptions = ControllerOptions()):
         require(0.0 < options.max_tilt_deg < 89.0, f"max_tilt_deg must be in (0, 89), got {options.max_tilt_deg}")
+        self.yaw_mode = yaw_mode_of(options)
         self.vehicle, self.gains, self.options = vehicle, gains, options
         self.theta = np.zeros(0)
         self._J = np.array(gains.inertia_nominal_kg_m2 or vehicle.inertia_kg_m2, dtype=float)
-        self._K = self._pack(gains)
         self._tan_max = math.tan(math.radians(options.max_tilt_deg))
-        self._S = np.zeros(18)
-        self._prime = True
+        self._P = make_params(gains, self._J, self._tan_max, vehicle.mass_kg, vehicle.g_m_s2,
+                              self.yaw_mode is YawMode.SETPOINT)
+        self.last_invalid_reason = ""
+        self.reset()
 
-    @staticmethod
-    def _pack(g: CascadeGains) -> np.ndarray:
-        return np.array([g.pos_p_xy, g.pos_p_z, g.max_speed_xy, g.max_speed_z,
-                         g.vel_p_xy, g.vel_i_xy, g.vel_d_xy, g.vel_p_z, g.vel_i_z, g.vel_d_z,
-                         g.vel_imax, g.vel_d_filter_hz, *g.att_p, *g.max_rate, *g.rate_p, *g.rate_i,
-                         *g.rate_d, g.rate_imax, g.rate_d_filter_hz], dtype=float)
-
-    def reset(self, state: VehicleState, ref: ReferenceSample) -> None:
-        self._S = np.zeros(18)
-        self._prime = True
+    def reset(self, state: VehicleState | None = None, ref: ReferenceSample | None = None) -> None:
+        self._M = np.zeros(1, dtype=CascadeMemory)
 
     def project(self, theta: np.ndarray) -> np.ndarray:
         return np.asarray(theta, dtype=float).copy()
 
-    def _yaw(self, ref: ReferenceSample) -> tuple[float, float]:
-        if self.options.yaw_mode == "setpoint":
-            return float(ref.yaw_rad), float(ref.yaw_rate_rad_s)
-        return 0.0, 0.0
-
-    def _run(self, t_s, state, ref, thrust_n, dt):
-        v = self.vehicle
-        if not _finite_state(state, ref) or (thrust_n is not None and not math.isfinite(thrust_n)):
-            return safe_output(t_s, v.mass_kg, v.g_m_s2, state.q, thrust_n, "non-finite input"), self._S
-        yaw, yaw_rate = self._yaw(ref)
-        q = state.q / np.linalg.norm(state.q)
-        out, S_new = cascade_kernel(state.p_ned_m, state.v_ned_m_s, q, state.omega_rad_s, ref.p, ref.v,
-                                    ref.a, yaw, yaw_rate, np.nan if thrust_n is None else float(thrust_n),
-                                    self._K, self._S, dt, v.mass_kg, v.g_m_s2, self._J, self._tan_max,
-                                    self._prime)
-        if not (np.all(np.isfinite(out)) and np.all(np.isfinite(S_new))):  # never emit NaN
-            return safe_output(t_s, v.mass_kg, v.g_m_s2, state.q, thrust_n, "non-finite result"), self._S
-        co = ControlOutput(t_s, float(out[0]), out[1:4].copy(), out[4:8].copy(), out[8:11].copy(),
-                           out[11:14].copy(), {"tilt_limited": float(out[14]), "i_vel": S_new[0:3].copy(),
-                                                "i_rate": S_new[6:9].copy(), "invalid_input": 0.0})
-        return co, S_new
-
     def law(self, t_s, state, ref, theta, thrust_n=None):
-        co, _ = self._run(t_s, state, ref, thrust_n, 0.0)
-        return co, np.zeros(0)
+        """The cascade with its integrators and D filters as they stand (not advanced)."""
+        return self._run(t_s, state, ref, thrust_n, 0.0), np.zeros(0)
 
     def step(self, t_s, state, ref, dt_s, thrust_n=None):
-        require(dt_s > 0 and math.isfinite(dt_s), f"dt_s must be > 0, got {dt_s}")
-        co, self._S = self._run(t_s, state, ref, thrust_n, float(dt_s))
-        self._prime = False
-        return co
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ParamError(f"dt_s must be > 0, got {dt_s}")
+        return self._run(t_s, state, ref, thrust_n, float(dt_s))
+
+    def _run(self, t_s, state, ref, thrust_n, dt):
+        o = cascade_kernel(t_s, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, ref.p, ref.v, ref.a,
+                           ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acc_rad_s2, thrust_arg(thrust_n),
+                           self.theta, self._P, self._M, dt)
+        return baseline_output(self, t_s, o, {"tilt_limited": float(o["tilt_limited"][0]),
+                                              "i_vel": o["i_vel"][0], "i_rate": o["i_rate"][0]})
+
+
+def baseline_output(ctl, t_s, o, internals: dict) -> ControlOutput:
+    """ControlOutput of a baseline's output record; on invalid input only the flag in internals."""
+    if o["invalid_input"][0]:
+        ctl.last_invalid_reason = REASONS[int(o["reason"][0])]
+        internals = {"invalid_input": 1.0}
+        t_s = float(t_s) if math.isfinite(t_s) else 0.0
+    else:
+        internals["invalid_input"] = 0.0
+    return ControlOutput(t_s, float(o["thrust_n"][0]), o["torque_nm"][0], o["q_d"][0], o["omega_cmd"][0],
+                         o["mu_d"][0], internals)
 
 
 def build(vehicle: VehicleParams, gains: Mapping, options: ControllerOptions = ControllerOptions()) -> CascadeController:

@@ -68,39 +68,27 @@ What the printed law does (measured; tests/test_four_step.py and the gain preset
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
 
 from sitl_ctl._jit import jit
-from sitl_ctl.control.domain import out_of_domain
 from sitl_ctl.control import attitude as att
 from sitl_ctl.control import nn
+from sitl_ctl.control.common import Derivatives, Inputs, YawMode, derivatives_of, thrust_arg, yaw_mode_of
+from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
-from sitl_ctl.control.reference import _step_kernel
 from sitl_ctl.frames import R_ib, qerr, qmul
-from sitl_ctl.model.dynamics import derivative as _plant_derivative
 from sitl_ctl.model.params import VehicleParams
 from sitl_ctl.params import ParamError, from_mapping, require
 from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
 
-__all__ = ["FourStepGains", "FourStepController", "build", "four_step_kernel", "four_step_reference",
-           "THETA_SIZE", "FS_SIZE"]
+__all__ = ["FourStepGains", "FourStepController", "build", "four_step_kernel", "four_step_law",
+           "four_step_reference", "THETA_SIZE", "FourStepParams", "FourStepMemory", "FourStepOutput"]
 
 THETA_SIZE = nn.N_WEIGHTS + 3  # rho_hat (27) + I_hat (3)
 _IH = nn.N_WEIGHTS  # index of I_hat in theta
-
-# Output layout of four_step_kernel
-FS_T, FS_TAU, FS_QD, FS_WA, FS_MUD = 0, 1, 4, 8, 11
-FS_E1, FS_E2, FS_QE, FS_WE = 14, 17, 20, 24
-FS_MUD_DOT, FS_MUD_DDOT, FS_WA_DOT, FS_A1_DOT = 27, 30, 33, 36
-FS_WD, FS_WD_DOT = 39, 42
-FS_V4, FS_V5 = 45, 46
-FS_TILT, FS_GUARD, FS_FLOOR = 47, 48, 49
-FS_FHAT, FS_MU_EFF, FS_UT, FS_UT_DOT = 50, 53, 56, 57
-FS_SIZE = 58
-
 
 def _vec3(name: str, v) -> None:
     require(len(v) == 3 and all(math.isfinite(x) for x in v), f"{name} needs 3 finite values, got {v}")
@@ -167,17 +155,53 @@ class FourStepGains:
         require(self.deriv_filter_hz > 0, "deriv_filter_hz must be > 0")
         require(math.isfinite(self.e2_sat_m_s) and self.e2_sat_m_s >= 0, "e2_sat_m_s must be >= 0 (0 = off)")
 
-    def packed(self) -> np.ndarray:
-        """G: the float vector the kernel reads (layout in four_step_kernel)."""
-        return np.array([self.Kp, *self.K1, *self.K2, *self.K3, *self.K4, *self.sigma, *self.gamma,
-                         *self.lam, *self.nu, self.nn_width, nn.Activation(self.activation).code,
-                         *self.I_hat_min, *self.I_hat_max, self.rho_hat_max, self.e2_sat_m_s], dtype=float)
+
+# The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
+FourStepParams = np.dtype([
+    ("Kp", "f8"), ("K1", "f8", 3), ("K2", "f8", 3), ("K3", "f8", 3), ("K4", "f8", 3),  # (4.10)-(4.78)
+    ("sigma", "f8", 3), ("gamma", "f8", 3), ("lam", "f8", 3), ("nu", "f8", 3),  # (4.63), (4.67)
+    ("nn_width", "f8"), ("activation", "i8"), ("ca", "f8", 9), ("cb", "f8", 9),  # the NN (4.55)
+    ("I_hat_min", "f8", 3), ("I_hat_max", "f8", 3), ("rho_hat_max", "f8"),  # projection band
+    ("e2_sat_m_s", "f8"), ("deriv_filter_hz", "f8"),
+    ("mass", "f8"), ("g", "f8"), ("max_tilt_rad", "f8"),
+    ("use_yaw", "?"), ("exact", "?"), ("adapt", "?"),
+    ("I_ref", "f8", 3),  # the inertia V5 is reported against (the law never sees it)
+    ("theta0", "f8", THETA_SIZE), ("lo", "f8", THETA_SIZE), ("hi", "f8", THETA_SIZE),
+])
+FourStepMemory = np.dtype([
+    ("theta", "f8", THETA_SIZE),  # [rho_hat (27), I_hat (3)]
+    # "filtered" derivatives: ext = [mu_d', mu_d'', omega_a'] and the previous tick's mu_d, omega_a
+    ("ext", "f8", 9), ("primed", "?"), ("prev_mu_d", "f8", 3), ("prev_wa", "f8", 3),
+])
+FourStepOutput = np.dtype([
+    ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4),  # T, tau (4.78), Q_d
+    ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", THETA_SIZE),  # (4.44), (4.23)
+    ("e1", "f8", 3), ("e2", "f8", 3), ("q_e", "f8", 4), ("omega_e", "f8", 3),
+    ("mu_d_dot", "f8", 3), ("mu_d_ddot", "f8", 3), ("omega_alpha_dot", "f8", 3), ("alpha1_dot", "f8", 3),
+    ("omega_d", "f8", 3), ("omega_d_dot", "f8", 3), ("f_hat", "f8", 3), ("mu_d_eff", "f8", 3),
+    ("u_t", "f8"), ("u_t_dot", "f8"),
+    ("V4", "f8"), ("V5", "f8"), ("V", "f8"),  # (4.46), (4.56)
+    ("theta", "f8", THETA_SIZE), ("rho_hat_norm", "f8", 3),  # the estimates this output used
+    ("tilt_limited", "f8"), ("fz_guard", "f8"), ("thrust_floor", "f8"),
+    ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]
+])
 
 
-# G layout
-_G_KP, _G_K1, _G_K2, _G_K3, _G_K4 = 0, 1, 4, 7, 10
-_G_SIG, _G_GAM, _G_LAM, _G_NU = 13, 16, 19, 22
-_G_W, _G_ACT, _G_IMIN, _G_IMAX, _G_RMAX, _G_E2SAT = 25, 26, 27, 30, 33, 34
+def make_params(gains: FourStepGains, vehicle: VehicleParams, max_tilt_rad: float, use_yaw: bool, exact: bool,
+                adapt: bool, theta0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    P = np.zeros(1, dtype=FourStepParams)
+    r = P[0]
+    r["Kp"], r["K1"], r["K2"], r["K3"], r["K4"] = gains.Kp, gains.K1, gains.K2, gains.K3, gains.K4
+    r["sigma"], r["gamma"], r["lam"], r["nu"] = gains.sigma, gains.gamma, gains.lam, gains.nu
+    r["nn_width"], r["activation"] = gains.nn_width, nn.Activation(gains.activation).code
+    r["ca"], r["cb"] = nn.grid_centres(gains.nn_centres)
+    r["I_hat_min"], r["I_hat_max"], r["rho_hat_max"] = gains.I_hat_min, gains.I_hat_max, gains.rho_hat_max
+    r["e2_sat_m_s"], r["deriv_filter_hz"] = gains.e2_sat_m_s, gains.deriv_filter_hz
+    r["mass"], r["g"], r["max_tilt_rad"] = vehicle.mass_kg, vehicle.g_m_s2, max_tilt_rad
+    r["use_yaw"], r["exact"], r["adapt"] = use_yaw, exact, adapt
+    r["I_ref"] = vehicle.inertia
+    r["theta0"], r["lo"], r["hi"] = theta0, lo, hi
+    return P
 
 
 # ---------------------------------------------------------------------------------------
@@ -208,17 +232,20 @@ def _mu_dot_of(q, w, u_t, u_t_dot):
 
 
 @jit
-def four_step_kernel(p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, theta, G, ca, cb,
-                     mass, g, u_given, use_yaw, max_tilt_rad, exact, ext, adapt, I_ref):
-    """One evaluation of the four-step law (4.9)-(4.78) and the adaptive laws (4.63), (4.67).
+def four_step_law(r, x, theta, P, ext):
+    """One evaluation of the four-step law (4.9)-(4.78) and the adaptive laws (4.63), (4.67)
+    into the output record ``r``; ``x`` the Inputs (finite, unit Q), ``theta`` inside its band.
 
-    ``u_given`` NaN: thrust commanded (D.2); else u_t = T/m given (pilot). ``exact`` False:
-    ``ext`` (9,) = [mu_d', mu_d'', omega_a'] from the shell's filters. ``I_ref`` (3,) is the
-    inertia used in the V5 report only (the law never sees it). Returns (out (FS_SIZE,),
-    theta_dot (30,)). Inputs are assumed finite (the shell checks).
+    ``x.thrust_n`` NaN: thrust commanded (D.2); else T given (pilot). ``P.exact`` False:
+    ``ext`` (9,) = [mu_d', mu_d'', omega_a'] from the shell's filters. ``P.I_ref`` is the
+    inertia used in the V5 report only (the law never sees it).
     """
-    out = np.zeros(FS_SIZE)
-    Kp = G[_G_KP]
+    p, v, q, w = x.p, x.v, x.q, x.omega
+    p_d, v_d, a_d, j_d, s_d = x.p_d, x.v_d, x.a_d, x.j_d, x.s_d
+    yaw, yaw_rate, yaw_acc = x.yaw, x.yaw_rate, x.yaw_acc
+    mass, g, use_yaw, max_tilt_rad, exact, adapt = P.mass, P.g, P.use_yaw, P.max_tilt_rad, P.exact, P.adapt
+    u_given = math.nan if math.isnan(x.thrust_n) else x.thrust_n / mass
+    Kp = P.Kp
     # Step 1-2: (4.9), (4.16), (4.18), (4.23)
     e1 = p_d - p
     e1d = v_d - v
@@ -226,36 +253,36 @@ def four_step_kernel(p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc
     e2 = np.empty(3)
     mu_d = np.empty(3)
     for i in range(3):
-        k1 = G[_G_K1 + i]
+        k1 = P.K1[i]
         e2[i] = k1 * e1[i] + v_d[i] - v[i]
         a1d[i] = k1 * e1d[i] + a_d[i]
-        mu_d[i] = Kp * e1[i] + G[_G_K2 + i] * e2[i] + a1d[i]
+        mu_d[i] = Kp * e1[i] + P.K2[i] * e2[i] + a1d[i]
     z3 = np.zeros(3)
     commanded = math.isnan(u_given)
     if exact:
         # pass 1: u_t from mu_d (value only)
         da = att.desired_attitude_kernel(mu_d, z3, z3, g, u_given, yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad)
-        u_t = da[att.DA_UT]
+        u_t = da.u_t
         mu = _mu_of(q, u_t, g)
         e1dd = a_d - mu
         a1dd = np.empty(3)
         e2d = np.empty(3)
         mu_d_dot = np.empty(3)
         for i in range(3):
-            k1 = G[_G_K1 + i]
+            k1 = P.K1[i]
             a1dd[i] = k1 * e1dd[i] + j_d[i]
             e2d[i] = a1d[i] - mu[i]
-            mu_d_dot[i] = Kp * e1d[i] + G[_G_K2 + i] * e2d[i] + a1dd[i]
+            mu_d_dot[i] = Kp * e1d[i] + P.K2[i] * e2d[i] + a1dd[i]
         # pass 2: u_t' from mu_d' (D.4)
         da = att.desired_attitude_kernel(mu_d, mu_d_dot, z3, g, u_given, yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad)
-        u_t_dot = da[att.DA_UT_DOT] if commanded else 0.0
+        u_t_dot = da.u_t_dot if commanded else 0.0
         mud = _mu_dot_of(q, w, u_t, u_t_dot)
         mu_d_ddot = np.empty(3)
         for i in range(3):
-            k1 = G[_G_K1 + i]
+            k1 = P.K1[i]
             a1ddd = k1 * (j_d[i] - mud[i]) + s_d[i]
             e2dd = a1dd[i] - mud[i]
-            mu_d_ddot[i] = Kp * e1dd[i] + G[_G_K2 + i] * e2dd + a1ddd
+            mu_d_ddot[i] = Kp * e1dd[i] + P.K2[i] * e2dd + a1ddd
         # pass 3: Q_d, omega_d, omega_d' (App. C, D)
         da = att.desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate, yaw_acc,
                                          use_yaw, max_tilt_rad)
@@ -264,20 +291,20 @@ def four_step_kernel(p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc
         mu_d_ddot = ext[3:6].copy()
         da = att.desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate, yaw_acc,
                                          use_yaw, max_tilt_rad)
-        u_t = da[att.DA_UT]
-        u_t_dot = da[att.DA_UT_DOT] if commanded else 0.0
+        u_t = da.u_t
+        u_t_dot = da.u_t_dot if commanded else 0.0
         mu = _mu_of(q, u_t, g)
         e2d = np.empty(3)
         for i in range(3):
             e2d[i] = a1d[i] - mu[i]  # (4.19): e2' = alpha_1' - mu
-    q_d = da[att.DA_QD:att.DA_QD + 4].copy()
-    w_d = da[att.DA_OMEGA_D:att.DA_OMEGA_D + 3].copy()
-    w_d_dot = da[att.DA_OMEGA_D_DOT:att.DA_OMEGA_D_DOT + 3].copy()
+    q_d = da.q_d
+    w_d = da.omega_d
+    w_d_dot = da.omega_d_dot
     # Step 3: (4.7), (A.22), (4.44)
     Qe = qerr(q_d, q)
     W = att.W_matrix(u_t, q, Qe)
     # e2 as it enters -W e2 (extension e2_sat_m_s; identity when 0) and its derivative
-    L = G[_G_E2SAT]
+    L = P.e2_sat_m_s
     e2w = e2.copy()
     e2w_d = e2d.copy()
     if L > 0.0:
@@ -292,7 +319,7 @@ def four_step_kernel(p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc
         s = 0.0
         for j in range(3):
             s += W[i, j] * e2w[j]
-        wa[i] = -G[_G_K3 + i] * Qe[1 + i] - s + w_d[i]
+        wa[i] = -P.K3[i] * Qe[1 + i] - s + w_d[i]
     we = w - wa  # (4.42)
     # omega_a' exactly along the model: (4.8), (4.129)
     if exact:
@@ -314,33 +341,33 @@ def four_step_kernel(p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc
             s = 0.0
             for j in range(3):
                 s += Wd[i, j] * e2w[j] + W[i, j] * e2w_d[j]
-            wa_dot[i] = -G[_G_K3 + i] * Qed[1 + i] - s + w_d_dot[i]
+            wa_dot[i] = -P.K3[i] * Qed[1 + i] - s + w_d_dot[i]
     else:
         wa_dot = ext[6:9].copy()
     # Step 4: NN (4.55) and torque (4.78)
-    xi = nn.nn_xi(w, ca, cb, G[_G_W], int(G[_G_ACT]))
+    xi = nn.nn_xi(w, P.ca, P.cb, P.nn_width, P.activation)
     rho = theta[0:27]
     f_hat = nn.nn_output(rho, xi)
     tau = np.empty(3)
     uu = np.empty(3)
     for i in range(3):
         Ih = theta[27 + i]
-        uu[i] = -G[_G_K4 + i] * we[i] - 0.5 * we[i] - Qe[1 + i] + wa_dot[i] - f_hat[i]  # u_i (4.60), (4.77)
+        uu[i] = -P.K4[i] * we[i] - 0.5 * we[i] - Qe[1 + i] + wa_dot[i] - f_hat[i]  # u_i (4.60), (4.77)
         tau[i] = Ih * uu[i]
     # Adaptive laws (4.63), (4.67), with the projection operator at the band's edges
-    theta_dot = np.zeros(30)
+    theta_dot = r.theta_dot
     if adapt:
-        rd = nn.weight_rate(rho, xi, we, G[_G_GAM:_G_GAM + 3], G[_G_SIG:_G_SIG + 3])
-        rmax = G[_G_RMAX]
+        rd = nn.weight_rate(rho, xi, we, P.gamma, P.sigma)
+        rmax = P.rho_hat_max
         for k in range(27):
-            r = rho[k]
-            if (r >= rmax and rd[k] > 0.0) or (r <= -rmax and rd[k] < 0.0):
+            rk = rho[k]
+            if (rk >= rmax and rd[k] > 0.0) or (rk <= -rmax and rd[k] < 0.0):
                 rd[k] = 0.0
             theta_dot[k] = rd[k]
         for i in range(3):
             Ih = theta[27 + i]
-            d = -we[i] * uu[i] / G[_G_LAM + i] - G[_G_NU + i] * Ih
-            if (Ih >= G[_G_IMAX + i] and d > 0.0) or (Ih <= G[_G_IMIN + i] and d < 0.0):
+            d = -we[i] * uu[i] / P.lam[i] - P.nu[i] * Ih
+            if (Ih >= P.I_hat_max[i] and d > 0.0) or (Ih <= P.I_hat_min[i] and d < 0.0):
                 d = 0.0
             theta_dot[27 + i] = d
     # Lyapunov functions: V4 of (4.46) and V5 of (4.56) with rho = 0 and I = I_ref as the
@@ -354,34 +381,132 @@ def four_step_kernel(p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc
         s = 0.0
         for k in range(9):
             s += rho[9 * i + k] * rho[9 * i + k]
-        V5 += 0.5 * G[_G_GAM + i] * s
-        dI = I_ref[i] - theta[27 + i]
-        V5 += 0.5 * G[_G_LAM + i] / I_ref[i] * dI * dI
-    out[FS_T] = mass * u_t
-    out[FS_TAU:FS_TAU + 3] = tau
-    out[FS_QD:FS_QD + 4] = q_d
-    out[FS_WA:FS_WA + 3] = wa
-    out[FS_MUD:FS_MUD + 3] = mu_d
-    out[FS_E1:FS_E1 + 3] = e1
-    out[FS_E2:FS_E2 + 3] = e2
-    out[FS_QE:FS_QE + 4] = Qe
-    out[FS_WE:FS_WE + 3] = we
-    out[FS_MUD_DOT:FS_MUD_DOT + 3] = mu_d_dot
-    out[FS_MUD_DDOT:FS_MUD_DDOT + 3] = mu_d_ddot
-    out[FS_WA_DOT:FS_WA_DOT + 3] = wa_dot
-    out[FS_A1_DOT:FS_A1_DOT + 3] = a1d
-    out[FS_WD:FS_WD + 3] = w_d
-    out[FS_WD_DOT:FS_WD_DOT + 3] = w_d_dot
-    out[FS_V4] = V4
-    out[FS_V5] = V5
-    out[FS_TILT] = da[att.DA_TILT_LIMITED]
-    out[FS_GUARD] = da[att.DA_FZ_GUARD]
-    out[FS_FLOOR] = da[att.DA_THRUST_FLOOR]
-    out[FS_FHAT:FS_FHAT + 3] = f_hat
-    out[FS_MU_EFF:FS_MU_EFF + 3] = da[att.DA_MU_EFF:att.DA_MU_EFF + 3]
-    out[FS_UT] = u_t
-    out[FS_UT_DOT] = u_t_dot
-    return out, theta_dot
+        V5 += 0.5 * P.gamma[i] * s
+        dI = P.I_ref[i] - theta[27 + i]
+        V5 += 0.5 * P.lam[i] / P.I_ref[i] * dI * dI
+    r.thrust_n = mass * u_t
+    for i in range(3):
+        r.torque_nm[i] = tau[i]
+        r.omega_alpha[i] = wa[i]
+        r.mu_d[i] = mu_d[i]
+        r.e1[i] = e1[i]
+        r.e2[i] = e2[i]
+        r.omega_e[i] = we[i]
+        r.mu_d_dot[i] = mu_d_dot[i]
+        r.mu_d_ddot[i] = mu_d_ddot[i]
+        r.omega_alpha_dot[i] = wa_dot[i]
+        r.alpha1_dot[i] = a1d[i]
+        r.omega_d[i] = w_d[i]
+        r.omega_d_dot[i] = w_d_dot[i]
+        r.f_hat[i] = f_hat[i]
+        r.mu_d_eff[i] = da.mu_d_eff[i]
+    for i in range(4):
+        r.q_d[i] = q_d[i]
+        r.q_e[i] = Qe[i]
+    r.V4 = V4
+    r.V5 = V5
+    r.V = V4 + V5
+    r.tilt_limited = 1.0 if da.tilt_limited else 0.0
+    r.fz_guard = 1.0 if da.fz_guard else 0.0
+    r.thrust_floor = 1.0 if da.thrust_floor else 0.0
+    r.u_t = u_t
+    r.u_t_dot = u_t_dot
+    for i in range(THETA_SIZE):
+        r.theta[i] = theta[i]
+
+
+@jit
+def _output_finite(r):
+    ok = (math.isfinite(r.thrust_n) and math.isfinite(r.V4) and math.isfinite(r.V5) and math.isfinite(r.u_t)
+          and math.isfinite(r.u_t_dot))
+    for i in range(3):
+        ok = (ok and math.isfinite(r.torque_nm[i]) and math.isfinite(r.omega_alpha[i]) and math.isfinite(r.mu_d[i])
+              and math.isfinite(r.e1[i]) and math.isfinite(r.e2[i]) and math.isfinite(r.omega_e[i])
+              and math.isfinite(r.mu_d_dot[i]) and math.isfinite(r.mu_d_ddot[i])
+              and math.isfinite(r.omega_alpha_dot[i]) and math.isfinite(r.alpha1_dot[i])
+              and math.isfinite(r.omega_d[i]) and math.isfinite(r.omega_d_dot[i]) and math.isfinite(r.f_hat[i])
+              and math.isfinite(r.mu_d_eff[i]))
+    for i in range(4):
+        ok = ok and math.isfinite(r.q_d[i]) and math.isfinite(r.q_e[i])
+    for i in range(THETA_SIZE):
+        ok = ok and math.isfinite(r.theta_dot[i])
+    return ok
+
+
+@jit
+def _safe_output(r, thrust_n, mass, g, code):
+    """Level attitude, zero torque and rates, hover thrust (or the given one when finite)."""
+    r.q_d[0] = 1.0
+    r.q_e[0] = 1.0
+    r.thrust_n = thrust_n if math.isfinite(thrust_n) else mass * g
+    r.invalid_input = 1.0
+    r.reason = code
+
+
+@jit
+def _clip_theta(theta, P, out):
+    """theta into its band [P.lo, P.hi]; a non-finite entry -> theta0 (the projection ``project``)."""
+    for i in range(THETA_SIZE):
+        x = theta[i]
+        if not math.isfinite(x):
+            x = P.theta0[i]
+        out[i] = min(max(x, P.lo[i]), P.hi[i])
+
+
+@jit
+def four_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P, M, dt):
+    """Check, evaluate (4.9)-(4.78) at theta (clipped to its band), and with dt > 0 advance M:
+    theta by Euler (ZOH) and projection, the "filtered" derivatives. Returns a FourStepOutput (1,)."""
+    o = np.zeros(1, dtype=FourStepOutput)
+    r = o[0]
+    P0, M0 = P[0], M[0]
+    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, THETA_SIZE)
+    if code == VALID:
+        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        Q = np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+        th = np.empty(THETA_SIZE)
+        for i in range(THETA_SIZE):
+            th[i] = min(max(theta[i], P0.lo[i]), P0.hi[i])
+        x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
+        four_step_law(r, x, th, P0, M0.ext)
+        if not _output_finite(r):  # cannot happen inside the domain; never emit NaN
+            code = BAD_RESULT
+    if code != VALID:
+        o = np.zeros(1, dtype=FourStepOutput)  # nothing of a failed evaluation leaks out
+        r = o[0]
+        _safe_output(r, thrust_n, P0.mass, P0.g, code)
+        return o
+    if not math.isnan(thrust_n):
+        r.thrust_n = thrust_n  # the given thrust is what is applied
+    for i in range(3):
+        s = 0.0
+        for k in range(9):
+            s += r.theta[9 * i + k] * r.theta[9 * i + k]
+        r.rho_hat_norm[i] = math.sqrt(s)
+    if dt > 0.0:
+        th = np.empty(THETA_SIZE)
+        for i in range(THETA_SIZE):
+            th[i] = theta[i] + dt * r.theta_dot[i]  # Euler with ZOH, then projection
+        _clip_theta(th, P0, M0.theta)
+        if not P0.exact:
+            _advance_filters(M0, r.mu_d, r.omega_alpha, dt, P0.deriv_filter_hz)
+    return o
+
+
+@jit
+def _advance_filters(M, mu_d, wa, dt, f_hz):
+    """Filtered backward differences of mu_d, mu_d' and omega_a (first-order low-pass at f_hz)."""
+    a = dt / (dt + 1.0 / (2.0 * math.pi * f_hz))
+    if M.primed:
+        for i in range(3):
+            d1_old = M.ext[i]
+            M.ext[i] += a * ((mu_d[i] - M.prev_mu_d[i]) / dt - M.ext[i])
+            M.ext[3 + i] += a * ((M.ext[i] - d1_old) / dt - M.ext[3 + i])
+            M.ext[6 + i] += a * ((wa[i] - M.prev_wa[i]) / dt - M.ext[6 + i])
+    M.primed = True
+    for i in range(3):
+        M.prev_mu_d[i] = mu_d[i]
+        M.prev_wa[i] = wa[i]
 
 
 # ---------------------------------------------------------------------------------------
@@ -475,32 +600,6 @@ def four_step_reference(state: VehicleState, ref: ReferenceSample, theta: np.nda
 # ---------------------------------------------------------------------------------------
 
 
-def _finite_inputs(state: VehicleState, ref: ReferenceSample, theta: np.ndarray, thrust_n) -> str | None:
-    for name, a in (("P", state.p_ned_m), ("V", state.v_ned_m_s), ("Q", state.q), ("omega", state.omega_rad_s),
-                    ("P_d", ref.p), ("V_d", ref.v), ("V_d'", ref.a), ("V_d''", ref.j), ("V_d'''", ref.s),
-                    ("theta", theta)):
-        want = (4,) if name == "Q" else (THETA_SIZE,) if name == "theta" else (3,)
-        if a.shape != want:
-            return f"{name} has shape {a.shape}, expected {want}"
-        if not np.all(np.isfinite(a)):
-            return f"{name} not finite"
-    for name, x in (("yaw", ref.yaw_rad), ("yaw rate", ref.yaw_rate_rad_s), ("yaw acc", ref.yaw_acc_rad_s2),
-                    ("t", state.t_s)):
-        if not math.isfinite(x):
-            return f"{name} not finite"
-    n = float(np.linalg.norm(state.q)) if np.max(np.abs(state.q)) < 2.0 else math.inf
-    if not 0.5 < n < 1.5:
-        return f"|Q| = {n:.3g} is not a unit quaternion"
-    if thrust_n is not None and not math.isfinite(thrust_n):
-        return "given thrust not finite"
-    return None
-
-
-# Choice: beyond these magnitudes the inputs are garbage, not a flight state; the law would
-# still be finite but its torques meaningless. The shell flags them like non-finite input.
-
-
-
 class FourStepController:
     """The four-step controller behind the Controller protocol."""
 
@@ -508,117 +607,81 @@ class FourStepController:
 
     def __init__(self, vehicle: VehicleParams, gains: FourStepGains, options: ControllerOptions = ControllerOptions()):
         require(0.0 < options.max_tilt_deg < 89.0, f"max_tilt_deg must be in (0, 89), got {options.max_tilt_deg}")
-        require(options.derivatives in ("exact", "filtered"),
-                f"derivatives must be 'exact' or 'filtered', got {options.derivatives!r}")
-        require(options.yaw_mode in ("thesis", "setpoint"), f"yaw_mode must be 'thesis' or 'setpoint', got {options.yaw_mode!r}")
+        self.yaw_mode = yaw_mode_of(options)
+        self.derivatives = derivatives_of(options)
         self.vehicle, self.gains, self.options = vehicle, gains, options
-        self._G = gains.packed()
-        self._ca, self._cb = nn.grid_centres(gains.nn_centres)
         self._I0 = np.array(gains.I_hat0 if gains.I_hat0 is not None else vehicle.inertia_kg_m2, dtype=float)
         require(bool(np.all(self._I0 >= np.array(gains.I_hat_min)) and np.all(self._I0 <= np.array(gains.I_hat_max))),
                 f"initial inertia estimate {self._I0} outside [I_hat_min, I_hat_max]")
-        self._I_ref = vehicle.inertia.copy()
         self._lo = np.r_[np.full(27, -gains.rho_hat_max), gains.I_hat_min]
         self._hi = np.r_[np.full(27, gains.rho_hat_max), gains.I_hat_max]
         self._max_tilt = math.radians(options.max_tilt_deg)
-        self._exact = options.derivatives == "exact"
-        self.theta = self.initial_theta()
-        self._filt = _DerivFilters()
+        self._P = make_params(gains, vehicle, self._max_tilt, self.yaw_mode is YawMode.SETPOINT,
+                              self.derivatives is Derivatives.EXACT, bool(options.adapt), self.initial_theta(),
+                              self._lo, self._hi)
         self.last_invalid_reason = ""
+        self.reset()
 
     def initial_theta(self) -> np.ndarray:
         return np.r_[np.full(27, self.gains.rho_hat0), self._I0]
 
-    def reset(self, state: VehicleState, ref: ReferenceSample) -> None:
-        self.theta = self.initial_theta()
-        self._filt = _DerivFilters()
+    @property
+    def theta(self) -> np.ndarray:
+        """The estimates the next ``step`` uses (the shell's storage: do not write into it)."""
+        return self._theta
+
+    @theta.setter
+    def theta(self, value) -> None:
+        self._theta[:] = value
+
+    def reset(self, state: VehicleState | None = None, ref: ReferenceSample | None = None) -> None:
+        self._M = np.zeros(1, dtype=FourStepMemory)
+        self._theta = self._M["theta"][0]
+        self._theta[:] = self.initial_theta()
 
     def project(self, theta: np.ndarray) -> np.ndarray:
-        th = np.asarray(theta, dtype=float)
-        bad = ~np.isfinite(th)
-        th = np.clip(np.where(bad, self.initial_theta(), th), self._lo, self._hi)
-        return th
+        out = np.empty(THETA_SIZE)
+        _clip_theta(np.asarray(theta, dtype=float), self._P[0], out)
+        return out
 
-    def _safe(self, t_s, thrust_n, reason):
-        """Non-finite or absurd input: level attitude, zero torque, hover (or the given)
-        thrust, ``internals['invalid_input'] = 1``; ``last_invalid_reason`` says why. The
-        runtime decides what to do (e.g. hand back to the autopilot)."""
-        self.last_invalid_reason = reason
-        v = self.vehicle
-        T = v.weight_n if thrust_n is None or not math.isfinite(thrust_n) else float(thrust_n)
-        return ControlOutput(t_s if math.isfinite(t_s) else 0.0, T, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]),
-                             np.zeros(3), np.zeros(3), {"invalid_input": 1.0})
-
-    def _evaluate(self, t_s, state, ref, theta, thrust_n, ext):
-        reason = _finite_inputs(state, ref, np.asarray(theta, dtype=float), thrust_n)
-        if reason is None:
-            reason = out_of_domain(state, ref)
-        if reason is not None:
-            return None, self._safe(t_s, thrust_n, reason), np.zeros(THETA_SIZE)
-        v = self.vehicle
-        q = state.q / np.linalg.norm(state.q)
-        th = np.clip(np.asarray(theta, dtype=float), self._lo, self._hi)
-        use_yaw = self.options.yaw_mode == "setpoint"
-        u_given = math.nan if thrust_n is None else float(thrust_n) / v.mass_kg
-        out, theta_dot = four_step_kernel(
-            state.p_ned_m, state.v_ned_m_s, q, state.omega_rad_s, ref.p, ref.v, ref.a, ref.j, ref.s,
-            float(ref.yaw_rad), float(ref.yaw_rate_rad_s), float(ref.yaw_acc_rad_s2), th, self._G,
-            self._ca, self._cb, v.mass_kg, v.g_m_s2, u_given, use_yaw, self._max_tilt, self._exact, ext,
-            bool(self.options.adapt), self._I_ref)
-        if not (np.all(np.isfinite(out)) and np.all(np.isfinite(theta_dot))):  # cannot happen; never emit NaN
-            return None, self._safe(t_s, thrust_n, "non-finite result"), np.zeros(THETA_SIZE)
-        thrust = float(out[FS_T]) if thrust_n is None else float(thrust_n)
-        internals = {
-            "e1": out[FS_E1:FS_E1 + 3].copy(), "e2": out[FS_E2:FS_E2 + 3].copy(),
-            "q_e": out[FS_QE:FS_QE + 4].copy(), "omega_e": out[FS_WE:FS_WE + 3].copy(),
-            "omega_alpha": out[FS_WA:FS_WA + 3].copy(), "omega_alpha_dot": out[FS_WA_DOT:FS_WA_DOT + 3].copy(),
-            "omega_d": out[FS_WD:FS_WD + 3].copy(), "omega_d_dot": out[FS_WD_DOT:FS_WD_DOT + 3].copy(),
-            "alpha1_dot": out[FS_A1_DOT:FS_A1_DOT + 3].copy(),
-            "mu_d_dot": out[FS_MUD_DOT:FS_MUD_DOT + 3].copy(), "mu_d_ddot": out[FS_MUD_DDOT:FS_MUD_DDOT + 3].copy(),
-            "mu_d_eff": out[FS_MU_EFF:FS_MU_EFF + 3].copy(), "f_hat": out[FS_FHAT:FS_FHAT + 3].copy(),
-            "I_hat": th[27:30].copy(),
-            "rho_hat_norm": np.array([np.linalg.norm(th[9 * i:9 * i + 9]) for i in range(3)]),
-            "V4": float(out[FS_V4]), "V5": float(out[FS_V5]), "V": float(out[FS_V4] + out[FS_V5]),
-            "tilt_limited": float(out[FS_TILT]), "fz_guard": float(out[FS_GUARD]),
-            "thrust_floor": float(out[FS_FLOOR]), "invalid_input": 0.0,
-        }
-        co = ControlOutput(t_s, thrust, out[FS_TAU:FS_TAU + 3].copy(), out[FS_QD:FS_QD + 4].copy(),
-                           out[FS_WA:FS_WA + 3].copy(), out[FS_MUD:FS_MUD + 3].copy(), internals)
-        return out, co, theta_dot
+    def evaluate(self, t_s, state: VehicleState, ref: ReferenceSample, theta, thrust_n=None) -> np.ndarray:
+        """The kernel's FourStepOutput record (1,) at theta; changes nothing."""
+        return four_step_kernel(float(t_s), state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s,
+                                ref.p, ref.v, ref.a, ref.j, ref.s, float(ref.yaw_rad), float(ref.yaw_rate_rad_s),
+                                float(ref.yaw_acc_rad_s2), thrust_arg(thrust_n), np.asarray(theta, dtype=float),
+                                self._P, self._M, 0.0)
 
     def law(self, t_s, state, ref, theta, thrust_n=None):
-        _, co, theta_dot = self._evaluate(t_s, state, ref, theta, thrust_n, self._filt.ext)
-        return co, theta_dot
+        o = self.evaluate(t_s, state, ref, theta, thrust_n)
+        return self._output(t_s, o), o["theta_dot"][0]
 
     def step(self, t_s, state, ref, dt_s, thrust_n=None):
-        require(dt_s > 0 and math.isfinite(dt_s), f"dt_s must be > 0, got {dt_s}")
-        out, co, theta_dot = self._evaluate(t_s, state, ref, self.theta, thrust_n, self._filt.ext)
-        if out is None:
-            return co  # invalid input: theta and the filters are left as they were
-        self.theta = self.project(self.theta + dt_s * theta_dot)  # Euler with ZOH, then projection
-        if not self._exact:
-            self._filt.update(out[FS_MUD:FS_MUD + 3], out[FS_WA:FS_WA + 3], dt_s, self.gains.deriv_filter_hz)
-        return co
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ParamError(f"dt_s must be > 0, got {dt_s}")
+        o = four_step_kernel(t_s, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s,
+                             ref.p, ref.v, ref.a, ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acc_rad_s2,
+                             thrust_arg(thrust_n), self._theta, self._P, self._M, dt_s)
+        return self._output(t_s, o)  # invalid input: theta and the filters were left as they were
 
-
-@dataclass
-class _DerivFilters:
-    """Filtered backward differences of mu_d, mu_d' and omega_a (ControllerOptions.derivatives
-    == "filtered"). ``ext`` = [mu_d', mu_d'', omega_a'] as the kernel reads it."""
-
-    ext: np.ndarray = field(default_factory=lambda: np.zeros(9))
-    prev_mu_d: np.ndarray | None = None
-    prev_wa: np.ndarray | None = None
-
-    def update(self, mu_d, wa, dt, f_hz):
-        a = dt / (dt + 1.0 / (2.0 * math.pi * f_hz))
-        if self.prev_mu_d is not None:
-            d1_old = self.ext[0:3].copy()
-            self.ext[0:3] += a * ((mu_d - self.prev_mu_d) / dt - self.ext[0:3])
-            self.ext[3:6] += a * ((self.ext[0:3] - d1_old) / dt - self.ext[3:6])
-            self.ext[6:9] += a * ((wa - self.prev_wa) / dt - self.ext[6:9])
-        self.prev_mu_d = np.array(mu_d, dtype=float)
-        self.prev_wa = np.array(wa, dtype=float)
+    def _output(self, t_s, o) -> ControlOutput:
+        if o["invalid_input"][0]:
+            self.last_invalid_reason = REASONS[int(o["reason"][0])]
+            return ControlOutput(float(t_s) if math.isfinite(t_s) else 0.0, float(o["thrust_n"][0]),
+                                 o["torque_nm"][0], o["q_d"][0], o["omega_alpha"][0], o["mu_d"][0],
+                                 {"invalid_input": 1.0})
+        th = o["theta"][0]
+        internals = {
+            "e1": o["e1"][0], "e2": o["e2"][0], "q_e": o["q_e"][0], "omega_e": o["omega_e"][0],
+            "omega_alpha": o["omega_alpha"][0], "omega_alpha_dot": o["omega_alpha_dot"][0],
+            "omega_d": o["omega_d"][0], "omega_d_dot": o["omega_d_dot"][0], "alpha1_dot": o["alpha1_dot"][0],
+            "mu_d_dot": o["mu_d_dot"][0], "mu_d_ddot": o["mu_d_ddot"][0], "mu_d_eff": o["mu_d_eff"][0],
+            "f_hat": o["f_hat"][0], "I_hat": th[27:30], "rho_hat_norm": o["rho_hat_norm"][0],
+            "V4": float(o["V4"][0]), "V5": float(o["V5"][0]), "V": float(o["V"][0]),
+            "tilt_limited": float(o["tilt_limited"][0]), "fz_guard": float(o["fz_guard"][0]),
+            "thrust_floor": float(o["thrust_floor"][0]), "invalid_input": 0.0,
+        }
+        return ControlOutput(t_s, float(o["thrust_n"][0]), o["torque_nm"][0], o["q_d"][0], o["omega_alpha"][0],
+                             o["mu_d"][0], internals)
 
 
 def build(vehicle: VehicleParams, gains: Mapping, options: ControllerOptions = ControllerOptions()) -> FourStepController:
@@ -626,109 +689,3 @@ def build(vehicle: VehicleParams, gains: Mapping, options: ControllerOptions = C
 
 
 register(ControllerKind.FOUR_STEP, "sitl_ctl.control.four_step:build", "4step-sampled")
-
-
-# ---------------------------------------------------------------------------------------
-# Continuous mode, fast: the law integrated with the plant (4.1)-(4.4) by RK4, all in numba
-# ---------------------------------------------------------------------------------------
-
-CL_COLS = ("t_s", "p_x", "p_y", "p_z", "e1_norm", "q_e_norm", "omega_e_norm", "I_hat_x", "I_hat_y",
-           "I_hat_z", "rho_hat_norm", "V4", "tau_max", "thrust_n", "tilt_deg", "omega_norm")
-
-
-@jit
-def closed_loop_rk4(x0, theta0, t0, t_end, h, log_every, G, ca, cb, mass, g, I_before, I_after, t_jump,
-                    max_tilt_rad, adapt, I_ref, ref_p0, ref_dp, ref_t0, ref_T, lo, hi):
-    """Integrate plant + four-step law (+ theta) with RK4 at step h, the law evaluated at every
-    stage (continuous time, as the thesis's Matlab ODE runs). Reference: the 9th-order smooth
-    step of sitl_ctl.control.reference (ref_dp = 0: hover at ref_p0). The true inertia is
-    I_before until t_jump, I_after from then on (section 4.4); the law is not told.
-    Returns (log (n, len(CL_COLS)), x, theta, ok): ok False if anything went non-finite."""
-    n = int(round((t_end - t0) / h))
-    n_log = n // log_every + 1
-    log = np.full((n_log, 16), np.nan)
-    x = x0.copy()
-    th = theta0.copy()
-    nx = 13
-    z = np.empty(nx + 30)
-    z[:nx] = x
-    z[nx:] = th
-    ext = np.zeros(9)
-    zero3 = np.zeros(3)
-    ok = True
-    li = 0
-    t = t0
-    ks = np.empty((4, nx + 30))
-    for k in range(n + 1):
-        for stage in range(4):
-            if k == n and stage > 0:
-                break
-            if stage == 0:
-                ts, zs = t, z.copy()
-            elif stage == 1:
-                ts, zs = t + 0.5 * h, z + 0.5 * h * ks[0]
-            elif stage == 2:
-                ts, zs = t + 0.5 * h, z + 0.5 * h * ks[1]
-            else:
-                ts, zs = t + h, z + h * ks[2]
-            r = _step_kernel(ts, ref_t0, ref_T, ref_p0, ref_dp, 0.0, 0.0)
-            p = zs[0:3].copy()
-            v = zs[3:6].copy()
-            qn = zs[6:10].copy()
-            nq = math.sqrt(qn[0] ** 2 + qn[1] ** 2 + qn[2] ** 2 + qn[3] ** 2)
-            qn = qn / nq
-            w = zs[10:13].copy()
-            thz = zs[nx:].copy()
-            for i in range(30):
-                thz[i] = min(max(thz[i], lo[i]), hi[i])
-            out, thd = four_step_kernel(p, v, qn, w, r[0, 0:3].copy(), r[1, 0:3].copy(), r[2, 0:3].copy(),
-                                        r[3, 0:3].copy(), r[4, 0:3].copy(), 0.0, 0.0, 0.0, thz, G, ca, cb,
-                                        mass, g, math.nan, False, max_tilt_rad, True, ext, adapt, I_ref)
-            Itrue = I_before if ts < t_jump else I_after
-            xd = _plant_derivative(zs[:nx], out[FS_T], out[FS_TAU:FS_TAU + 3].copy(), mass, g, Itrue, 0.0, zero3)
-            ks[stage, :nx] = xd
-            ks[stage, nx:] = thd
-            if stage == 0 and k % log_every == 0:
-                log[li, 0] = t
-                log[li, 1:4] = p
-                log[li, 4] = math.sqrt(np.sum(out[FS_E1:FS_E1 + 3] ** 2))
-                log[li, 5] = math.sqrt(np.sum(out[FS_QE + 1:FS_QE + 4] ** 2))
-                log[li, 6] = math.sqrt(np.sum(out[FS_WE:FS_WE + 3] ** 2))
-                log[li, 7:10] = thz[27:30]
-                log[li, 10] = math.sqrt(np.sum(thz[0:27] ** 2))
-                log[li, 11] = out[FS_V4]
-                log[li, 12] = np.max(np.abs(out[FS_TAU:FS_TAU + 3]))
-                log[li, 13] = out[FS_T]
-                log[li, 14] = math.degrees(math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (qn[1] ** 2 + qn[2] ** 2)))))
-                log[li, 15] = math.sqrt(np.sum(w ** 2))
-                li += 1
-        if k == n:
-            break
-        z = z + (h / 6.0) * (ks[0] + 2.0 * ks[1] + 2.0 * ks[2] + ks[3])
-        nq = math.sqrt(z[6] ** 2 + z[7] ** 2 + z[8] ** 2 + z[9] ** 2)
-        for i in range(4):
-            z[6 + i] /= nq
-        for i in range(30):
-            z[nx + i] = min(max(z[nx + i], lo[i]), hi[i])
-        t = t0 + (k + 1) * h
-        if not np.all(np.isfinite(z)) or np.max(np.abs(z[0:6])) > 1e4:
-            ok = False
-            break
-    return log[:li], z[:nx].copy(), z[nx:].copy(), ok
-
-
-def simulate_continuous(ctl: "FourStepController", x0, t_end_s: float, h_s: float, log_every: int = 100,
-                        step_from=None, step_to=None, step_t0_s: float = 0.5, step_duration_s: float = 1.0,
-                        inertia_after=None, t_jump_s: float = math.inf):
-    """Convenience wrapper of ``closed_loop_rk4`` for a controller object (thrust commanded,
-    thesis yaw). Returns (dict of logged columns, x_end, theta_end, ok)."""
-    v = ctl.vehicle
-    p0 = np.array(step_from if step_from is not None else np.asarray(x0)[0:3], dtype=float)
-    dp = np.zeros(3) if step_to is None else np.asarray(step_to, dtype=float) - p0
-    I_before = v.inertia.copy()
-    I_after = I_before if inertia_after is None else np.asarray(inertia_after, dtype=float)
-    log, x, th, ok = closed_loop_rk4(np.asarray(x0, dtype=float), ctl.theta.copy(), 0.0, float(t_end_s), float(h_s),
-                                     int(log_every), ctl._G, ctl._ca, ctl._cb, v.mass_kg, v.g_m_s2, I_before,
-                                     I_after, float(t_jump_s), ctl._max_tilt, bool(ctl.options.adapt), ctl._I_ref,
-                                     p0, dp, float(step_t0_s), float(step_duration_s), ctl._lo, ctl._hi)
-    return {name: log[:, i] for i, name in enumerate(CL_COLS)}, x, th, ok

@@ -36,14 +36,16 @@ from typing import Mapping
 import numpy as np
 
 from sitl_ctl._jit import jit
-from sitl_ctl.control.cascade import _finite_state, rotation_to_q, safe_output
+from sitl_ctl.control.cascade import baseline_output, rotation_to_q, safe_output_into
+from sitl_ctl.control.common import Inputs, YawMode, thrust_arg, yaw_mode_of
+from sitl_ctl.control.domain import BAD_RESULT, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_bi
 from sitl_ctl.model.params import VehicleParams
-from sitl_ctl.params import from_mapping, require
+from sitl_ctl.params import ParamError, from_mapping, require
 from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
 
-__all__ = ["SE3Gains", "SE3Controller", "build", "se3_kernel", "unit_derivs"]
+__all__ = ["SE3Gains", "SE3Controller", "build", "se3_kernel", "unit_derivs", "SE3Params", "SE3Output"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,11 +107,29 @@ def _vee_skew_part(M):
     return out
 
 
+# The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
+SE3Params = np.dtype([
+    ("k_x", "f8", 3), ("k_v", "f8", 3), ("k_R", "f8", 3), ("k_W", "f8", 3),
+    ("J", "f8", 3),  # nominal inertia (kg m^2)
+    ("mass", "f8"), ("g", "f8"), ("tan_max", "f8"), ("use_yaw", "?"),
+])
+SE3Output = np.dtype([
+    ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4), ("omega_cmd", "f8", 3),  # f, M, R_d, W_d
+    ("mu_d", "f8", 3),  # what A asks for, (A + m g e3)/m
+    ("tilt_limited", "f8"), ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]
+])
+
+
 @jit
-def se3_kernel(p, v, q, W, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_given,
-               kx, kv, kR, kW, mass, g, J, tan_max):
-    """One evaluation of Lee et al.'s law. Returns out (16,) = [f, M(3), q_d(4), W_d(3),
-    mu_d(3), tilt_limited, 0]."""
+def _se3(r, x, P):
+    """One evaluation of Lee et al.'s law into the output record ``r``; ``x`` the Inputs."""
+    p, v, q, W, p_d, v_d, a_d, j_d, s_d = x.p, x.v, x.q, x.omega, x.p_d, x.v_d, x.a_d, x.j_d, x.s_d
+    if P.use_yaw:
+        yaw, yaw_rate, yaw_acc = x.yaw, x.yaw_rate, x.yaw_acc
+    else:
+        yaw, yaw_rate, yaw_acc = 0.0, 0.0, 0.0
+    thrust_given, kx, kv, kR, kW = x.thrust_n, P.k_x, P.k_v, P.k_R, P.k_W
+    mass, g, J, tan_max = P.mass, P.g, P.J, P.tan_max
     pilot = thrust_given == thrust_given
     # R_L = body -> NED = R(Q)^T (2.31)
     RL = R_bi(q)
@@ -186,19 +206,50 @@ def se3_kernel(p, v, q, W, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thru
     JW = J * W
     gyro = _cross(W, JW)
     WxWd = _cross(W, Wd_b)
-    out = np.zeros(16)
-    out[0] = f
+    r.thrust_n = f
     for i in range(3):
-        out[1 + i] = -kR[i] * eR[i] - kW[i] * eW[i] + gyro[i] - J[i] * (WxWd[i] - Wdd_b[i])
+        r.torque_nm[i] = -kR[i] * eR[i] - kW[i] * eW[i] + gyro[i] - J[i] * (WxWd[i] - Wdd_b[i])
     qd = rotation_to_q(Rd)
-    out[4:8] = qd
-    out[8:11] = Wd
+    for i in range(4):
+        r.q_d[i] = qd[i]
+    for i in range(3):
+        r.omega_cmd[i] = Wd[i]
     # virtual acceleration: what A asks for, (A + m g e3)/m
-    out[11] = A[0] / mass
-    out[12] = A[1] / mass
-    out[13] = A[2] / mass + g
-    out[14] = 1.0 if limited else 0.0
-    return out
+    r.mu_d[0] = A[0] / mass
+    r.mu_d[1] = A[1] / mass
+    r.mu_d[2] = A[2] / mass + g
+    r.tilt_limited = 1.0 if limited else 0.0
+
+
+@jit
+def _finite_record(r):
+    ok = math.isfinite(r.thrust_n)
+    for i in range(3):
+        ok = ok and math.isfinite(r.torque_nm[i]) and math.isfinite(r.omega_cmd[i]) and math.isfinite(r.mu_d[i])
+    for i in range(4):
+        ok = ok and math.isfinite(r.q_d[i])
+    return ok
+
+
+@jit
+def se3_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P, M, dt):
+    """Check and evaluate Lee et al.'s law (no state: ``theta`` empty, ``M`` and ``dt`` unused,
+    kept for the common kernel interface). Returns an SE3Output record (1,)."""
+    o = np.zeros(1, dtype=SE3Output)
+    r = o[0]
+    P0 = P[0]
+    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 0)
+    if code == VALID:
+        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        Q = np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+        _se3(r, Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n), P0)
+        if not _finite_record(r):  # never emit NaN
+            code = BAD_RESULT
+    if code != VALID:
+        o = np.zeros(1, dtype=SE3Output)
+        r = o[0]
+        safe_output_into(r, thrust_n, P0.mass, P0.g, code)
+    return o
 
 
 class SE3Controller:
@@ -208,40 +259,34 @@ class SE3Controller:
 
     def __init__(self, vehicle: VehicleParams, gains: SE3Gains, options: ControllerOptions = ControllerOptions()):
         require(0.0 < options.max_tilt_deg < 89.0, f"max_tilt_deg must be in (0, 89), got {options.max_tilt_deg}")
+        self.yaw_mode = yaw_mode_of(options)
         self.vehicle, self.gains, self.options = vehicle, gains, options
         self.theta = np.zeros(0)
         self._J = np.array(gains.inertia_nominal_kg_m2 or vehicle.inertia_kg_m2, dtype=float)
-        self._k = [np.array(getattr(gains, n), dtype=float) for n in ("k_x", "k_v", "k_R", "k_W")]
         self._tan_max = math.tan(math.radians(options.max_tilt_deg))
+        self._P = np.zeros(1, dtype=SE3Params)
+        r = self._P[0]
+        r["k_x"], r["k_v"], r["k_R"], r["k_W"] = gains.k_x, gains.k_v, gains.k_R, gains.k_W
+        r["J"], r["mass"], r["g"], r["tan_max"] = self._J, vehicle.mass_kg, vehicle.g_m_s2, self._tan_max
+        r["use_yaw"] = self.yaw_mode is YawMode.SETPOINT
+        self._M = np.zeros(0)
+        self.last_invalid_reason = ""
 
-    def reset(self, state: VehicleState, ref: ReferenceSample) -> None:
+    def reset(self, state: VehicleState | None = None, ref: ReferenceSample | None = None) -> None:
         pass
 
     def project(self, theta: np.ndarray) -> np.ndarray:
         return np.asarray(theta, dtype=float).copy()
 
     def law(self, t_s, state, ref, theta, thrust_n=None):
-        v = self.vehicle
-        if (not _finite_state(state, ref) or not math.isfinite(ref.yaw_acc_rad_s2)
-                or (thrust_n is not None and not math.isfinite(thrust_n))):
-            return safe_output(t_s, v.mass_kg, v.g_m_s2, state.q, thrust_n, "input outside the domain"), np.zeros(0)
-        if self.options.yaw_mode == "setpoint":
-            yaw, yr, ya = float(ref.yaw_rad), float(ref.yaw_rate_rad_s), float(ref.yaw_acc_rad_s2)
-        else:
-            yaw, yr, ya = 0.0, 0.0, 0.0
-        q = state.q / np.linalg.norm(state.q)
-        kx, kv, kR, kW = self._k
-        out = se3_kernel(state.p_ned_m, state.v_ned_m_s, q, state.omega_rad_s, ref.p, ref.v, ref.a, ref.j, ref.s,
-                         yaw, yr, ya, np.nan if thrust_n is None else float(thrust_n), kx, kv, kR, kW,
-                         v.mass_kg, v.g_m_s2, self._J, self._tan_max)
-        if not np.all(np.isfinite(out)):  # never emit NaN
-            return safe_output(t_s, v.mass_kg, v.g_m_s2, state.q, thrust_n, "non-finite result"), np.zeros(0)
-        co = ControlOutput(t_s, float(out[0]), out[1:4].copy(), out[4:8].copy(), out[8:11].copy(),
-                           out[11:14].copy(), {"tilt_limited": float(out[14]), "invalid_input": 0.0})
-        return co, np.zeros(0)
+        o = se3_kernel(t_s, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, ref.p, ref.v, ref.a,
+                       ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acc_rad_s2, thrust_arg(thrust_n),
+                       self.theta, self._P, self._M, 0.0)
+        return baseline_output(self, t_s, o, {"tilt_limited": float(o["tilt_limited"][0])}), np.zeros(0)
 
     def step(self, t_s, state, ref, dt_s, thrust_n=None):
-        require(dt_s > 0 and math.isfinite(dt_s), f"dt_s must be > 0, got {dt_s}")
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ParamError(f"dt_s must be > 0, got {dt_s}")
         return self.law(t_s, state, ref, self.theta, thrust_n)[0]
 
 

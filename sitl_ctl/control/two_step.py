@@ -60,10 +60,9 @@ import numpy as np
 
 from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as _att
-from sitl_ctl.control.attitude import (
-    DA_MU_EFF, DA_OMEGA_D, DA_OMEGA_D_DOT, DA_QD, DA_QD_DOT, DA_TILT_LIMITED, DA_FZ_GUARD,
-    DA_THRUST_FLOOR, DA_UT, DA_UT_DOT, desired_attitude_kernel, h_jet, kbar, kbar_dot,
-)
+from sitl_ctl.control.attitude import desired_attitude_kernel, h_jet, kbar, kbar_dot
+from sitl_ctl.control.common import Derivatives, Inputs, YawMode, derivatives_of, thrust_arg, yaw_mode_of
+from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr
 from sitl_ctl.model.params import VehicleParams
@@ -71,7 +70,7 @@ from sitl_ctl.params import ParamError, from_mapping, require
 from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
 
 __all__ = ["TwoStepGains", "TwoStepController", "build", "reference_law", "I_HAT_MIN",
-           "two_step_kernel"]
+           "two_step_kernel", "TwoStepParams", "TwoStepMemory", "TwoStepOutput", "lyapunov_kernel"]
 
 I_HAT_MIN = 1e-6  # kg m^2: floor of I^ applied by ``project`` (the sampled shell)
 
@@ -123,91 +122,105 @@ class TwoStepGains:
         require(self.deriv_filter_tau_s >= 0, "deriv_filter_tau_s must be >= 0")
 
 
-# Packed gain vector for the kernel.
-_G_EPS1, _G_EPS2, _G_EPS3, _G_EPS4, _G_K1 = 0, 1, 2, 3, 4
-_G_K2, _G_KQ, _G_KU, _G_GAMMA, _G_GAMMA_E2, _G_LAM = 5, 8, 11, 14, 17, 20
-_G_HALF, _G_TAU_F = 23, 24
-_G_SIZE = 25
+# The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
+TwoStepParams = np.dtype([
+    ("eps1", "f8"), ("eps2", "f8"), ("eps3", "f8"), ("eps4", "f8"), ("k1", "f8"),  # (4.86), (4.87)
+    ("k2", "f8", 3), ("kq", "f8", 3), ("ku", "f8", 3),  # K2 (4.93), K_q (4.106), K_u (4.122)
+    ("gamma", "f8", 3), ("gamma_e2", "f8", 3), ("lam", "f8", 3),  # (4.110), (4.87), (4.119)
+    ("half", "f8"),  # 0.5 with the 1/2 omega_e term of (4.121), else 0
+    ("tau_f", "f8"),  # s, filter of the "filtered" omega_alpha'
+    ("mass", "f8"), ("g", "f8"), ("max_tilt_rad", "f8"),
+    ("use_yaw", "?"), ("exact", "?"), ("adapt", "?"), ("projection", "?"),
+    ("theta0", "f8", 6), ("lo", "f8", 6), ("hi", "f8", 6),  # initial estimates and the band of ``project``
+])
+TwoStepMemory = np.dtype([
+    ("theta", "f8", 6),  # [delta^ (3), I^ (3)]
+    # "filtered" derivatives: the previous tick's time, omega_alpha and filtered omega_alpha'
+    ("filt_valid", "?"), ("filt_t", "f8"), ("filt_wa", "f8", 3), ("filt_wad", "f8", 3),
+])
+TwoStepOutput = np.dtype([
+    ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4),  # T (D.2), tau (4.122), Q_d
+    ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", 6),  # (4.106), (4.93), (4.115), (4.119)
+    ("e1", "f8", 3), ("e2", "f8", 3), ("q_e", "f8", 4), ("omega_e", "f8", 3), ("omega_d", "f8", 3),
+    ("omega_alpha_dot", "f8", 3), ("mu_d_eff", "f8", 3), ("u_t", "f8"),
+    ("theta", "f8", 6),  # the estimates this output used
+    ("tilt_limited", "f8"), ("assumption1_guard", "f8"), ("thrust_floor", "f8"),
+    ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]
+])
 
-# Output layout of the kernel.
-O_T, O_TAU, O_QD, O_WA, O_MUD, O_THD = 0, 1, 4, 8, 11, 14
-O_E1, O_E2, O_QE, O_WE, O_WD, O_WA_DOT, O_MU_EFF = 20, 23, 26, 30, 33, 36, 39
-O_TILT, O_FZ_GUARD, O_NONFINITE, O_THRUST_FLOOR, O_UT = 42, 43, 44, 45, 46
-O_FILT = 47  # new filter state: [valid, t, omega_alpha (3), filtered derivative (3)]
-O_SIZE = 55
-FILT_SIZE = 8
 
-
-def pack_gains(gains: TwoStepGains) -> np.ndarray:
-    g = np.zeros(_G_SIZE)
-    g[_G_EPS1], g[_G_EPS2], g[_G_EPS3], g[_G_EPS4] = gains.eps1, gains.eps2, gains.eps3, gains.eps4
-    g[_G_K1] = gains.k1
-    g[_G_K2:_G_K2 + 3] = gains.k2
-    g[_G_KQ:_G_KQ + 3] = gains.kq
-    g[_G_KU:_G_KU + 3] = gains.ku
-    g[_G_GAMMA:_G_GAMMA + 3] = gains.gamma
-    g[_G_GAMMA_E2:_G_GAMMA_E2 + 3] = gains.gamma_e2
-    g[_G_LAM:_G_LAM + 3] = gains.lam
-    g[_G_HALF] = 0.5 if gains.half_omega_e else 0.0
-    g[_G_TAU_F] = gains.deriv_filter_tau_s
-    return g
+def make_params(gains: TwoStepGains, mass: float, g: float, max_tilt_rad: float, use_yaw: bool, exact: bool,
+                adapt: bool, theta0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    P = np.zeros(1, dtype=TwoStepParams)
+    r = P[0]
+    r["eps1"], r["eps2"], r["eps3"], r["eps4"], r["k1"] = gains.eps1, gains.eps2, gains.eps3, gains.eps4, gains.k1
+    r["k2"], r["kq"], r["ku"] = gains.k2, gains.kq, gains.ku
+    r["gamma"], r["gamma_e2"], r["lam"] = gains.gamma, gains.gamma_e2, gains.lam
+    r["half"] = 0.5 if gains.half_omega_e else 0.0
+    r["tau_f"] = gains.deriv_filter_tau_s
+    r["mass"], r["g"], r["max_tilt_rad"] = mass, g, max_tilt_rad
+    r["use_yaw"], r["exact"], r["adapt"], r["projection"] = use_yaw, exact, adapt, gains.projection
+    r["theta0"], r["lo"], r["hi"] = theta0, lo, hi
+    return P
 
 
 @jit
-def _safe_output(out, mass, g, thrust_given):
+def _safe_output(r, mass, g, thrust_given, theta, code):
     """Level attitude, hover thrust (or the given one when finite), zero torque and rates."""
-    for i in range(O_SIZE):
-        out[i] = 0.0
-    out[O_QD] = 1.0
-    out[O_QE] = 1.0
+    r.q_d[0] = 1.0
+    r.q_e[0] = 1.0
     if math.isfinite(thrust_given) and thrust_given >= 0.0:
-        out[O_T] = thrust_given
+        r.thrust_n = thrust_given
     else:
-        out[O_T] = mass * g if (math.isfinite(mass) and math.isfinite(g)) else 0.0
-    out[O_NONFINITE] = 1.0
+        r.thrust_n = mass * g if (math.isfinite(mass) and math.isfinite(g)) else 0.0
+    for i in range(theta.shape[0]):
+        if math.isfinite(theta[i]):
+            r.theta[i] = theta[i]
+    r.invalid_input = 1.0
+    r.reason = code
 
 
 @jit
-def _all_finite(a):
-    for i in range(a.shape[0]):
-        if not math.isfinite(a[i]):
-            return False
-    return True
+def _output_finite(r):
+    ok = math.isfinite(r.thrust_n) and math.isfinite(r.u_t)
+    for i in range(3):
+        ok = ok and math.isfinite(r.torque_nm[i]) and math.isfinite(r.omega_alpha[i]) and math.isfinite(r.mu_d[i])
+        ok = ok and math.isfinite(r.e1[i]) and math.isfinite(r.e2[i]) and math.isfinite(r.omega_e[i])
+        ok = ok and math.isfinite(r.omega_d[i]) and math.isfinite(r.omega_alpha_dot[i])
+        ok = ok and math.isfinite(r.mu_d_eff[i])
+    for i in range(4):
+        ok = ok and math.isfinite(r.q_d[i]) and math.isfinite(r.q_e[i])
+    for i in range(6):
+        ok = ok and math.isfinite(r.theta_dot[i])
+    return ok
 
 
 @jit
-def two_step_kernel(t, p, v, q, w, pd, vd, ad, jd, sd, yaw, yaw_rate, yaw_acc, theta, gv,
-                    mass, g, thrust_given, use_yaw, max_tilt_rad, exact, filt):
-    """One evaluation of (4.83)-(4.122); returns the packed output (layout O_*).
+def _law(r, x, theta, P, M):
+    """One evaluation of (4.83)-(4.122) into the output record ``r``; ``x`` the Inputs.
 
-    ``thrust_given`` NaN: thrust commanded, T = m u_t (D.2); else the pilot's T (N).
-    ``exact`` True: omega_alpha' along the model; False: filtered difference using ``filt``
-    ([valid, t_prev, omega_alpha_prev (3), filtered (3)]).
+    ``x.thrust_n`` NaN: thrust commanded, T = m u_t (D.2); else the pilot's T (N).
+    ``P.exact`` True: omega_alpha' along the model; False: filtered difference using the
+    filter state in ``M`` (read only here).
     """
-    out = np.zeros(O_SIZE)
-    ok = (math.isfinite(t) and math.isfinite(yaw) and math.isfinite(yaw_rate)
-          and math.isfinite(yaw_acc) and _all_finite(p) and _all_finite(v) and _all_finite(q)
-          and _all_finite(w) and _all_finite(pd) and _all_finite(vd) and _all_finite(ad)
-          and _all_finite(jd) and _all_finite(sd) and _all_finite(theta)
-          and (math.isnan(thrust_given) or math.isfinite(thrust_given)))
-    qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]) if ok else 0.0
-    if not ok or not (qn > 1e-9):
-        _safe_output(out, mass, g, thrust_given)
-        return out
-    q0, q1, q2, q3 = q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn
-    Q = np.array([q0, q1, q2, q3])
-    w1, w2, w3 = w[0], w[1], w[2]
+    mass, g = P.mass, P.g
+    thrust_given = x.thrust_n
+    Q = x.q
+    q0, q1, q2, q3 = Q[0], Q[1], Q[2], Q[3]
+    w1, w2, w3 = x.omega[0], x.omega[1], x.omega[2]
+    pd, vd, ad, jd, sd = x.p_d, x.v_d, x.a_d, x.j_d, x.s_d
     commanded = math.isnan(thrust_given)
+    exact = P.exact
 
-    eps1, eps2, eps3, eps4 = gv[_G_EPS1], gv[_G_EPS2], gv[_G_EPS3], gv[_G_EPS4]
-    k1 = gv[_G_K1]
-    ge = gv[_G_GAMMA_E2:_G_GAMMA_E2 + 3]
+    eps1, eps2, eps3, eps4 = P.eps1, P.eps2, P.eps3, P.eps4
+    k1 = P.k1
+    ge = P.gamma_e2
 
     e1 = np.empty(3)
     e2 = np.empty(3)
     for i in range(3):
-        e1[i] = pd[i] - p[i]  # (4.9)
-        e2[i] = vd[i] - v[i]  # (4.83)
+        e1[i] = pd[i] - x.p[i]  # (4.9)
+        e2[i] = vd[i] - x.v[i]  # (4.83)
     z3 = np.zeros(3)
 
     # mu_d (4.93): value first (it fixes T, hence mu)
@@ -215,12 +228,13 @@ def two_step_kernel(t, p, v, q, w, pd, vd, ad, jd, sd, yaw, yaw_rate, yaw_acc, t
     h2 = h_jet(e2, z3, z3, eps3, eps4)
     mud = np.empty(3)
     for i in range(3):
-        mud[i] = ad[i] + (k1 * eps2 * h1[0, i] + gv[_G_K2 + i] * h2[0, i]) / ge[i]
+        mud[i] = ad[i] + (k1 * eps2 * h1[0, i] + P.k2[i] * h2[0, i]) / ge[i]
 
     ug = math.nan if commanded else thrust_given / mass
+    yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad = x.yaw, x.yaw_rate, x.yaw_acc, P.use_yaw, P.max_tilt_rad
     da = desired_attitude_kernel(mud, z3, z3, g, ug, yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad)
     # u_t = T/m actually applied: commanded (guarded) or the given one
-    u = da[DA_UT] if commanded else ug
+    u = da.u_t if commanded else ug
     # body z axis in NED, b3 = R(Q)^T e3 (2.31), and its rate R^T S(omega) e3 (4.5)
     # R^T's columns are R_ib's rows (2.30)
     R = R_ib(Q)
@@ -239,12 +253,11 @@ def two_step_kernel(t, p, v, q, w, pd, vd, ad, jd, sd, yaw, yaw_rate, yaw_acc, t
     h2 = h_jet(e2, e2d, z3, eps3, eps4)
     mudd = np.empty(3)
     for i in range(3):
-        mudd[i] = jd[i] + (k1 * eps2 * h1[1, i] + gv[_G_K2 + i] * h2[1, i]) / ge[i]
+        mudd[i] = jd[i] + (k1 * eps2 * h1[1, i] + P.k2[i] * h2[1, i]) / ge[i]
 
     if exact:
-        da = desired_attitude_kernel(mud, mudd, z3, g, ug, yaw, yaw_rate, yaw_acc, use_yaw,
-                                     max_tilt_rad)
-        ud = da[DA_UT_DOT] if commanded else 0.0
+        da = desired_attitude_kernel(mud, mudd, z3, g, ug, yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad)
+        ud = da.u_t_dot if commanded else 0.0
         # mu' = -u' b3 - u b3' ; e2'' = V_d'' - mu'
         e2dd = np.array([jd[0] + ud * b1 + u * bd1, jd[1] + ud * b2 + u * bd2,
                          jd[2] + ud * b3 + u * bd3])
@@ -252,16 +265,15 @@ def two_step_kernel(t, p, v, q, w, pd, vd, ad, jd, sd, yaw, yaw_rate, yaw_acc, t
         h2 = h_jet(e2, e2d, e2dd, eps3, eps4)
         muddd = np.empty(3)
         for i in range(3):
-            muddd[i] = sd[i] + (k1 * eps2 * h1[2, i] + gv[_G_K2 + i] * h2[2, i]) / ge[i]  # (4.133)
+            muddd[i] = sd[i] + (k1 * eps2 * h1[2, i] + P.k2[i] * h2[2, i]) / ge[i]  # (4.133)
     else:
         ud = 0.0
         muddd = z3
-    da = desired_attitude_kernel(mud, mudd, muddd, g, ug, yaw, yaw_rate, yaw_acc, use_yaw,
-                                 max_tilt_rad)
+    da = desired_attitude_kernel(mud, mudd, muddd, g, ug, yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad)
     if commanded:
-        ud = da[DA_UT_DOT]
-    QD = da[DA_QD:DA_QD + 4]
-    QDd = da[DA_QD_DOT:DA_QD_DOT + 4]
+        ud = da.u_t_dot
+    QD = da.q_d
+    QDd = da.q_d_dot
 
     # Q_e = Q_d^-1 ⊙ Q (4.7)
     qe = qerr(QD, Q)
@@ -280,7 +292,7 @@ def two_step_kernel(t, p, v, q, w, pd, vd, ad, jd, sd, yaw, yaw_rate, yaw_acc, t
     wa = np.empty(3)
     for i in range(3):
         wa[i] = (-2.0 * u * (K[0, i] * ge2[0] + K[1, i] * ge2[1] + K[2, i] * ge2[2])
-                 - gv[_G_KQ + i] * qe[1 + i] + da[DA_OMEGA_D + i])
+                 - P.kq[i] * qe[1 + i] + da.omega_d[i])
 
     wad = np.empty(3)
     if exact:
@@ -292,72 +304,116 @@ def two_step_kernel(t, p, v, q, w, pd, vd, ad, jd, sd, yaw, yaw_rate, yaw_acc, t
                       - 2.0 * (ud * K[2, i] + u * Kd[2, i]) * ge2[2]
                       - 2.0 * u * (K[0, i] * ge[0] * e2d[0] + K[1, i] * ge[1] * e2d[1]
                                    + K[2, i] * ge[2] * e2d[2])
-                      - gv[_G_KQ + i] * qed[1 + i] + da[DA_OMEGA_D_DOT + i])
+                      - P.kq[i] * qed[1 + i] + da.omega_d_dot[i])
     else:
         # backward difference of omega_alpha between ticks, first-order filtered
-        tau_f = gv[_G_TAU_F]
-        dt = t - filt[1]
-        if filt[0] > 0.5 and dt > 0.0:
+        tau_f = P.tau_f
+        dt = x.t_s - M.filt_t
+        if M.filt_valid and dt > 0.0:
             a = dt / (tau_f + dt)
             for i in range(3):
-                raw = (wa[i] - filt[2 + i]) / dt
-                wad[i] = filt[5 + i] + a * (raw - filt[5 + i])
+                raw = (wa[i] - M.filt_wa[i]) / dt
+                wad[i] = M.filt_wad[i] + a * (raw - M.filt_wad[i])
         else:
             for i in range(3):
-                wad[i] = filt[5 + i] if filt[0] > 0.5 else 0.0
-        out[O_FILT] = 1.0
-        out[O_FILT + 1] = t
-        for i in range(3):
-            out[O_FILT + 2 + i] = wa[i]
-            out[O_FILT + 5 + i] = wad[i]
+                wad[i] = M.filt_wad[i] if M.filt_valid else 0.0
 
     # omega_e (4.95); torque (4.122); adaptation (4.115), (4.119)
     we = np.array([w1 - wa[0], w2 - wa[1], w3 - wa[2]])
     cross = np.array([w2 * w3, w1 * w3, w1 * w2])
-    half = gv[_G_HALF]
+    half = P.half
     for i in range(3):
         # u_i = tau_i / I^_i (4.113) is, by (4.121), the bracket below: it does not depend on
         # I^_i, so there is no division and the law is defined for every I^ (the proof's
         # identity (4.114) holds for any I^ as well). I^ is kept positive by ``project``.
-        ui = -gv[_G_KU + i] * we[i] - half * we[i] - qe[1 + i] + wad[i] - theta[i] * cross[i]
-        out[O_TAU + i] = theta[3 + i] * ui  # (4.122)
-        out[O_THD + i] = we[i] * cross[i] / gv[_G_GAMMA + i]  # (4.115)
-        out[O_THD + 3 + i] = -we[i] * ui / gv[_G_LAM + i]  # (4.119)
-        out[O_E1 + i] = e1[i]
-        out[O_E2 + i] = e2[i]
-        out[O_WA + i] = wa[i]
-        out[O_WE + i] = we[i]
-        out[O_WD + i] = da[DA_OMEGA_D + i]
-        out[O_WA_DOT + i] = wad[i]
-        out[O_MUD + i] = mud[i]
-        out[O_MU_EFF + i] = da[DA_MU_EFF + i]
+        ui = -P.ku[i] * we[i] - half * we[i] - qe[1 + i] + wad[i] - theta[i] * cross[i]
+        r.torque_nm[i] = theta[3 + i] * ui  # (4.122)
+        if P.adapt:
+            r.theta_dot[i] = we[i] * cross[i] / P.gamma[i]  # (4.115)
+            r.theta_dot[3 + i] = -we[i] * ui / P.lam[i]  # (4.119)
+        r.e1[i] = e1[i]
+        r.e2[i] = e2[i]
+        r.omega_alpha[i] = wa[i]
+        r.omega_e[i] = we[i]
+        r.omega_d[i] = da.omega_d[i]
+        r.omega_alpha_dot[i] = wad[i]
+        r.mu_d[i] = mud[i]
+        r.mu_d_eff[i] = da.mu_d_eff[i]
     for i in range(4):
-        out[O_QD + i] = QD[i]
-        out[O_QE + i] = qe[i]
+        r.q_d[i] = QD[i]
+        r.q_e[i] = qe[i]
+    for i in range(6):
+        r.theta[i] = theta[i]
     # (D.2); a given (pilot's) thrust passes through, a negative one (impossible) as 0
-    out[O_T] = mass * u if commanded else max(thrust_given, 0.0)
-    out[O_UT] = u
-    out[O_TILT] = da[DA_TILT_LIMITED]
-    out[O_FZ_GUARD] = da[DA_FZ_GUARD]
-    out[O_THRUST_FLOOR] = da[DA_THRUST_FLOOR]
-    if not _all_finite(out):  # overflow from huge (finite) inputs: never let NaN/inf out
-        _safe_output(out, mass, g, thrust_given)
-    return out
+    r.thrust_n = mass * u if commanded else max(thrust_given, 0.0)
+    r.u_t = u
+    r.tilt_limited = 1.0 if da.tilt_limited else 0.0
+    r.assumption1_guard = 1.0 if da.fz_guard else 0.0
+    r.thrust_floor = 1.0 if da.thrust_floor else 0.0
 
 
 @jit
-def lyapunov_kernel(e1, e2, qe, we, theta, gv, true_inertia):
+def project_kernel(theta, P, out):
+    """theta into ``out``: NaN -> theta0; inside [P.lo, P.hi] when ``projection``; I^ >= I_HAT_MIN."""
+    for i in range(6):
+        x = theta[i]
+        if not math.isfinite(x):
+            x = P.theta0[i]
+        if P.projection:
+            x = min(max(x, P.lo[i]), P.hi[i])
+        if i >= 3:
+            x = max(x, I_HAT_MIN)
+        out[i] = x
+
+
+@jit
+def two_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P, M, dt):
+    """Check, evaluate (4.83)-(4.122), and with dt > 0 advance M: theta by Euler (ZOH) and
+    projection, the "filtered" derivative's state. Returns a TwoStepOutput record (1,)."""
+    o = np.zeros(1, dtype=TwoStepOutput)
+    r = o[0]
+    P0, M0 = P[0], M[0]
+    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 6)
+    if code == VALID:
+        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        Q = np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+        x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
+        _law(r, x, theta, P0, M0)
+        if not _output_finite(r):  # overflow from huge (finite) inputs: never let NaN/inf out
+            code = BAD_RESULT
+    if code != VALID:
+        o = np.zeros(1, dtype=TwoStepOutput)  # nothing of a failed evaluation leaks out
+        r = o[0]
+        _safe_output(r, P0.mass, P0.g, thrust_n, theta, code)
+        return o
+    if dt > 0.0 and math.isfinite(dt):
+        if P0.adapt:
+            th = np.empty(6)
+            for i in range(6):
+                th[i] = theta[i] + dt * r.theta_dot[i]  # Euler (ZOH)
+            project_kernel(th, P0, M0.theta)
+        if not P0.exact:
+            M0.filt_valid = True
+            M0.filt_t = t
+            for i in range(3):
+                M0.filt_wa[i] = r.omega_alpha[i]
+                M0.filt_wad[i] = r.omega_alpha_dot[i]
+    return o
+
+
+@jit
+def lyapunov_kernel(e1, e2, qe, we, theta, P, true_inertia):
     """V = V2 + V6, (4.87), (4.97), (4.110), with beta_i = 1/I_i and delta_i of (4.110)."""
-    eps1, eps2, k1 = gv[_G_EPS1], gv[_G_EPS2], gv[_G_K1]
+    eps1, eps2, k1 = P.eps1, P.eps2, P.k1
     ix, iy, iz = true_inertia[0], true_inertia[1], true_inertia[2]
     delta = np.array([(iy - iz) / ix, (iz - ix) / iy, (ix - iy) / iz])
     V1 = k1 * (math.sqrt(eps1 + eps2 * (e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)) - math.sqrt(eps1))
     V = V1
     for i in range(3):
-        V += 0.5 * gv[_G_GAMMA_E2 + i] * e2[i] * e2[i]  # (4.87)
+        V += 0.5 * P.gamma_e2[i] * e2[i] * e2[i]  # (4.87)
         V += qe[1 + i] * qe[1 + i] + 0.5 * we[i] * we[i]  # (4.97)
-        V += 0.5 * gv[_G_GAMMA + i] * (delta[i] - theta[i]) ** 2  # (4.110)
-        V += 0.5 * gv[_G_LAM + i] * (true_inertia[i] - theta[3 + i]) ** 2 / true_inertia[i]
+        V += 0.5 * P.gamma[i] * (delta[i] - theta[i]) ** 2  # (4.110)
+        V += 0.5 * P.lam[i] * (true_inertia[i] - theta[3 + i]) ** 2 / true_inertia[i]
     V += (qe[0] - 1.0) ** 2
     return V
 
@@ -383,13 +439,10 @@ class TwoStepController:
 
     def __post_init__(self) -> None:
         o = self.options
-        if o.derivatives not in ("exact", "filtered"):
-            raise ParamError(f"derivatives must be 'exact' or 'filtered', got {o.derivatives!r}")
-        if o.yaw_mode not in ("thesis", "setpoint"):
-            raise ParamError(f"yaw_mode must be 'thesis' or 'setpoint', got {o.yaw_mode!r}")
+        self.yaw_mode = yaw_mode_of(o)
+        self.derivatives = derivatives_of(o)
         if not (0.0 < o.max_tilt_deg < 90.0):
             raise ParamError(f"max_tilt_deg must be in (0, 90), got {o.max_tilt_deg}")
-        self._gv = pack_gains(self.gains)
         self._nominal_inertia = self.vehicle.inertia
         ih = np.array(self.gains.inertia_hat0) if self.gains.inertia_hat0 else self.vehicle.inertia
         if self.gains.delta_hat0:
@@ -402,90 +455,88 @@ class TwoStepController:
         self._hi = np.concatenate([np.full(3, self.gains.delta_max), hi * self._nominal_inertia])
         self._mass = float(self.vehicle.mass_kg)
         self._g = float(self.vehicle.g_m_s2)
-        self._use_yaw = o.yaw_mode == "setpoint"
         self._tilt = math.radians(o.max_tilt_deg)
-        self._exact = o.derivatives == "exact"
-        self.theta = self.theta0.copy()
-        self._filt = np.zeros(FILT_SIZE)
+        self._P = make_params(self.gains, self._mass, self._g, self._tilt, self.yaw_mode is YawMode.SETPOINT,
+                              self.derivatives is Derivatives.EXACT, bool(o.adapt), self.theta0, self._lo, self._hi)
+        self.last_invalid_reason = ""
+        self.reset()
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The estimates the next ``step`` uses (the shell's storage: do not write into it)."""
+        return self._theta
+
+    @theta.setter
+    def theta(self, value) -> None:
+        self._theta[:] = value
 
     # -- protocol ----------------------------------------------------------------------
     def reset(self, state: VehicleState | None = None, ref: ReferenceSample | None = None) -> None:
-        self.theta = self.theta0.copy()
-        self._filt = np.zeros(FILT_SIZE)
+        self._M = np.zeros(1, dtype=TwoStepMemory)
+        self._theta = self._M["theta"][0]
+        self._theta[:] = self.theta0
 
     def evaluate(self, t_s: float, state: VehicleState, ref: ReferenceSample, theta: np.ndarray,
                  thrust_n: float | None = None) -> np.ndarray:
-        """The packed kernel output (layout O_*); for simulators that want raw speed."""
-        p, v, a, j, s = _ref_arrays(ref)
-        tg = math.nan if thrust_n is None else float(thrust_n)
-        if thrust_n is not None and math.isnan(tg):
-            tg = math.inf  # a NaN throttle is a bad input, not "commanded": safe output
-        return two_step_kernel(float(t_s), state.p_ned_m, state.v_ned_m_s, state.q,
-                               state.omega_rad_s, p, v, a, j, s, float(ref.yaw_rad),
-                               float(ref.yaw_rate_rad_s), float(ref.yaw_acc_rad_s2),
-                               np.asarray(theta, dtype=float), self._gv, self._mass, self._g, tg,
-                               self._use_yaw, self._tilt, self._exact, self._filt)
+        """The kernel's TwoStepOutput record (1,) at theta; changes nothing."""
+        return two_step_kernel(float(t_s), state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s,
+                               ref.p, ref.v, ref.a, ref.j, ref.s, float(ref.yaw_rad),
+                               float(ref.yaw_rate_rad_s), float(ref.yaw_acc_rad_s2), thrust_arg(thrust_n),
+                               np.asarray(theta, dtype=float), self._P, self._M, 0.0)
 
     def law(self, t_s: float, state: VehicleState, ref: ReferenceSample, theta: np.ndarray,
             thrust_n: float | None = None) -> tuple[ControlOutput, np.ndarray]:
         o = self.evaluate(t_s, state, ref, theta, thrust_n)
-        theta_dot = o[O_THD:O_THD + 6].copy() if self.options.adapt else np.zeros(6)
-        return self._output(t_s, o, theta), theta_dot
+        return self._output(t_s, o), o["theta_dot"][0]
 
     def project(self, theta: np.ndarray) -> np.ndarray:
         """Keep theta inside its band (``projection``); I^ always >= I_HAT_MIN; NaN -> theta0."""
-        th = np.asarray(theta, dtype=float).copy()
-        bad = ~np.isfinite(th)
-        th[bad] = self.theta0[bad]
-        if self.gains.projection:
-            th = np.minimum(np.maximum(th, self._lo), self._hi)
-        th[3:] = np.maximum(th[3:], I_HAT_MIN)
-        return th
+        out = np.empty(6)
+        project_kernel(np.asarray(theta, dtype=float), self._P[0], out)
+        return out
 
     def step(self, t_s: float, state: VehicleState, ref: ReferenceSample, dt_s: float,
              thrust_n: float | None = None) -> ControlOutput:
-        o = self.evaluate(t_s, state, ref, self.theta, thrust_n)
-        out = self._output(t_s, o, self.theta)
-        if self.options.adapt and o[O_NONFINITE] == 0.0 and dt_s > 0 and math.isfinite(dt_s):
-            self.theta = self.project(self.theta + dt_s * o[O_THD:O_THD + 6])  # Euler (ZOH)
-        if not self._exact and o[O_NONFINITE] == 0.0:
-            self._filt = o[O_FILT:O_FILT + FILT_SIZE].copy()
-        return out
+        o = two_step_kernel(t_s, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s,
+                            ref.p, ref.v, ref.a, ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s,
+                            ref.yaw_acc_rad_s2, thrust_arg(thrust_n), self._theta, self._P, self._M, dt_s)
+        return self._output(t_s, o)
 
     # -- helpers -----------------------------------------------------------------------
     def lyapunov(self, state: VehicleState, ref: ReferenceSample, theta: np.ndarray,
                  true_inertia, thrust_n: float | None = None) -> float:
         """V = V2 + V6 ((4.97), (4.110)) at (state, ref, theta) for the true inertia."""
         o = self.evaluate(state.t_s, state, ref, theta, thrust_n)
-        return float(lyapunov_kernel(o[O_E1:O_E1 + 3], o[O_E2:O_E2 + 3], o[O_QE:O_QE + 4],
-                                     o[O_WE:O_WE + 3], np.asarray(theta, float), self._gv,
-                                     np.asarray(true_inertia, float)))
+        return float(lyapunov_kernel(o["e1"][0], o["e2"][0], o["q_e"][0], o["omega_e"][0],
+                                     np.asarray(theta, float), self._P[0], np.asarray(true_inertia, float)))
 
-    def _output(self, t_s: float, o: np.ndarray, theta: np.ndarray) -> ControlOutput:
-        th = np.asarray(theta, dtype=float)
+    def _output(self, t_s: float, o: np.ndarray) -> ControlOutput:
+        invalid = float(o["invalid_input"][0])
+        th = o["theta"][0]
         internals = {
-            "e1": o[O_E1:O_E1 + 3].copy(),
-            "e2": o[O_E2:O_E2 + 3].copy(),
-            "q_e": o[O_QE:O_QE + 4].copy(),
-            "omega_e": o[O_WE:O_WE + 3].copy(),
-            "omega_alpha": o[O_WA:O_WA + 3].copy(),
-            "omega_alpha_dot": o[O_WA_DOT:O_WA_DOT + 3].copy(),
-            "omega_d": o[O_WD:O_WD + 3].copy(),
-            "mu_d_eff": o[O_MU_EFF:O_MU_EFF + 3].copy(),
-            "delta_hat": th[0:3].copy(),
-            "I_hat": th[3:6].copy(),
-            "tilt_limited": float(o[O_TILT]),
-            "assumption1_guard": float(o[O_FZ_GUARD]),
-            "thrust_floor": float(o[O_THRUST_FLOOR]),
-            "nonfinite_input": float(o[O_NONFINITE]),
+            "e1": o["e1"][0],
+            "e2": o["e2"][0],
+            "q_e": o["q_e"][0],
+            "omega_e": o["omega_e"][0],
+            "omega_alpha": o["omega_alpha"][0],
+            "omega_alpha_dot": o["omega_alpha_dot"][0],
+            "omega_d": o["omega_d"][0],
+            "mu_d_eff": o["mu_d_eff"][0],
+            "delta_hat": th[0:3],
+            "I_hat": th[3:6],
+            "tilt_limited": float(o["tilt_limited"][0]),
+            "assumption1_guard": float(o["assumption1_guard"][0]),
+            "thrust_floor": float(o["thrust_floor"][0]),
+            "invalid_input": invalid,
         }
-        if self.true_inertia is not None and o[O_NONFINITE] == 0.0:
-            internals["V"] = float(lyapunov_kernel(o[O_E1:O_E1 + 3], o[O_E2:O_E2 + 3],
-                                                   o[O_QE:O_QE + 4], o[O_WE:O_WE + 3], th,
-                                                   self._gv, np.asarray(self.true_inertia, float)))
-        return ControlOutput(float(t_s), float(o[O_T]), o[O_TAU:O_TAU + 3].copy(),
-                             o[O_QD:O_QD + 4].copy(), o[O_WA:O_WA + 3].copy(),
-                             o[O_MUD:O_MUD + 3].copy(), internals)
+        if invalid:
+            self.last_invalid_reason = REASONS[int(o["reason"][0])]
+        elif self.true_inertia is not None:
+            internals["V"] = float(lyapunov_kernel(o["e1"][0], o["e2"][0], o["q_e"][0], o["omega_e"][0], th,
+                                                   self._P[0], np.asarray(self.true_inertia, float)))
+        omega_alpha = o["omega_alpha"][0]
+        return ControlOutput(t_s, float(o["thrust_n"][0]), o["torque_nm"][0], o["q_d"][0], omega_alpha,
+                             o["mu_d"][0], internals)
 
 
 def build(vehicle: VehicleParams, gains_mapping, options: ControllerOptions = ControllerOptions()):

@@ -1,0 +1,92 @@
+"""What the four controllers share: their option Enums, the kernels' input record, the thrust
+argument and reading a kernel's output record.
+
+How a controller is laid out (two_step.py, four_step.py, cascade.py, se3.py):
+
+- ``<Name>Params``: a numpy structured dtype of the gains and fixed settings, filled once at
+  construction; ``<Name>Memory``: the shell's state (adaptive estimates theta, filters, PID
+  integrators), updated in place by the kernel in the sampled step. Numba reads both by field
+  name (``P.k2[i]``, ``M.theta[i]``).
+- ``<name>_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n,
+  theta, P, M, dt)``: the arguments are the fields of VehicleState and ReferenceSample in
+  their order, the given thrust, theta and the two records. It checks the input
+  (domain.check_inputs), evaluates the law, and with dt > 0 advances M (the sampled step);
+  with dt = 0 it changes nothing (the pure ``law``). It returns a fresh one-element array of
+  the ``<Name>Output`` dtype, fields named after the thesis.
+  The records' arrays are passed one by one, not in a NamedTuple, because numba types flat
+  arrays in its C dispatcher and a NamedTuple of arrays in Python (microseconds per call);
+  inside the kernel they become an ``Inputs`` NamedTuple at once.
+- The shell turns the output record into a ControlOutput. ``out[name][0]`` is a view of the
+  record's storage, which is fresh for every call, so no copy is needed.
+"""
+from __future__ import annotations
+
+import math
+from enum import Enum
+from typing import NamedTuple
+
+import numpy as np
+
+from sitl_ctl.params import ParamError
+
+__all__ = ["YawMode", "Derivatives", "yaw_mode_of", "derivatives_of", "Inputs", "thrust_arg", "LEVEL_Q"]
+
+LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
+
+
+class YawMode(str, Enum):
+    """Heading of the desired attitude."""
+
+    THESIS = "thesis"  # App. C: q_d3 = 0, the heading is not controlled
+    SETPOINT = "setpoint"  # extension: track ReferenceSample.yaw_rad (and its rates)
+
+
+class Derivatives(str, Enum):
+    """How the backstepping laws get the derivatives of their virtual controls."""
+
+    EXACT = "exact"  # along the model (4.1)-(4.4) and the reference
+    FILTERED = "filtered"  # filtered backward differences between ticks, for flight data
+
+
+def yaw_mode_of(options) -> YawMode:
+    """ControllerOptions.yaw_mode as a YawMode; an unknown value is a ParamError."""
+    try:
+        return YawMode(options.yaw_mode)
+    except ValueError:
+        raise ParamError(f"yaw_mode must be one of {[m.value for m in YawMode]}, got {options.yaw_mode!r}") from None
+
+
+def derivatives_of(options) -> Derivatives:
+    """ControllerOptions.derivatives as a Derivatives; an unknown value is a ParamError."""
+    try:
+        return Derivatives(options.derivatives)
+    except ValueError:
+        raise ParamError(f"derivatives must be one of {[d.value for d in Derivatives]}, "
+                         f"got {options.derivatives!r}") from None
+
+
+class Inputs(NamedTuple):
+    """One evaluation's input inside a kernel (the fields of VehicleState and ReferenceSample)."""
+
+    t_s: float
+    p: np.ndarray  # P (3,) NED
+    v: np.ndarray  # V (3,)
+    q: np.ndarray  # Q (4,), unit (normalised by the kernel)
+    omega: np.ndarray  # body rates (3,)
+    p_d: np.ndarray  # P_d and its derivatives V_d, V_d', V_d'', V_d'''
+    v_d: np.ndarray
+    a_d: np.ndarray
+    j_d: np.ndarray
+    s_d: np.ndarray
+    yaw: float  # heading set-point (YawMode.SETPOINT), its rate and acceleration
+    yaw_rate: float
+    yaw_acc: float
+    thrust_n: float  # NaN: thrust commanded by the law; else the given (pilot's) thrust
+
+
+def thrust_arg(thrust_n: float | None) -> float:
+    """The kernels' thrust argument: NaN = commanded (None); a given NaN is bad input (inf)."""
+    if thrust_n is None:
+        return math.nan
+    t = float(thrust_n)
+    return math.inf if t != t else t

@@ -1,0 +1,89 @@
+"""What every controller shares: one meaning of invalid input, options validated once, and
+the compiled domain check equal to its readable form (sitl_ctl/control/domain.py)."""
+import math
+
+import numpy as np
+import pytest
+
+from sitl_ctl.control import domain
+from sitl_ctl.control.common import YawMode
+from sitl_ctl.control.registry import ControllerKind, ControllerOptions, build_controller
+from sitl_ctl.model.params import load_vehicle
+from sitl_ctl.params import ParamError
+from sitl_ctl.records import ReferenceSample, VehicleState
+from sitl_ctl.sim.closed_loop import _diverged
+
+VEH = load_vehicle()
+KINDS = [k.value for k in ControllerKind]
+HOLD = ReferenceSample.hold(0.0, (0.0, 0.0, -1.0))
+
+
+def _state(p=(0.0, 0.0, -1.0), v=(0.0, 0.0, 0.0), q=(1.0, 0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0)):
+    return VehicleState(0.0, np.array(p, float), np.array(v, float), np.array(q, float), np.array(w, float))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_unknown_yaw_mode_is_rejected_at_construction(kind):
+    with pytest.raises(ParamError, match="yaw_mode"):
+        build_controller(kind, VEH, options=ControllerOptions(yaw_mode="heading"))
+    ctl = build_controller(kind, VEH, options=ControllerOptions(yaw_mode="setpoint"))
+    assert ctl.yaw_mode is YawMode.SETPOINT
+
+
+@pytest.mark.parametrize("kind", ["two-step", "four-step"])
+def test_unknown_derivatives_is_rejected(kind):
+    with pytest.raises(ParamError, match="derivatives"):
+        build_controller(kind, VEH, options=ControllerOptions(derivatives="numerical"))
+
+
+BAD = {
+    "body rate out of range": _state(w=(0.0, 2e3, 0.0)),
+    "speed out of range": _state(v=(5e3, 0.0, 0.0)),
+    "position error out of range": _state(p=(0.0, 2e4, -1.0)),
+    "Q is not a unit quaternion": _state(q=(0.3, 0.0, 0.0, 0.0)),
+    "input not finite": _state(p=(math.nan, 0.0, -1.0)),
+}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("why", sorted(BAD))
+def test_invalid_input_has_one_meaning_in_every_controller(kind, why):
+    """Outside the domain every controller flags ``invalid_input``, says why, emits the safe
+    output and leaves its estimates alone; ``last_invalid_reason`` names the cause."""
+    ctl = build_controller(kind, VEH)
+    theta0 = np.array(ctl.theta, dtype=float).copy()
+    out = ctl.step(0.0, BAD[why], HOLD, 0.01)
+    assert out.internals["invalid_input"] == 1.0
+    assert ctl.last_invalid_reason == why
+    assert np.all(out.torque_nm == 0.0) and np.array_equal(out.q_d, [1.0, 0.0, 0.0, 0.0])
+    assert out.thrust_n == pytest.approx(VEH.mass_kg * VEH.g_m_s2)
+    assert np.array_equal(ctl.theta, theta0)
+    # the simulator's divergence check reads the same flag for all four
+    assert _diverged(np.r_[BAD[why].p_ned_m, np.zeros(10)], HOLD.p, out) is not None
+    good = ctl.step(0.01, _state(), HOLD, 0.01)
+    assert good.internals["invalid_input"] == 0.0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_given_thrust_nan_is_invalid_and_the_safe_thrust_is_hover(kind):
+    ctl = build_controller(kind, VEH)
+    out = ctl.step(0.0, _state(), HOLD, 0.01, thrust_n=math.nan)
+    assert out.internals["invalid_input"] == 1.0 and ctl.last_invalid_reason == "given thrust not finite"
+    assert out.thrust_n == pytest.approx(VEH.mass_kg * VEH.g_m_s2)
+
+
+def test_compiled_domain_check_equals_the_readable_one():
+    rng = np.random.default_rng(4)
+    scales = (1.0,) * 30 + (1e3, 1e4, 1e6, 1e7)  # mostly inside, each bound crossed now and then
+    n_out = 0
+    for _ in range(3000):
+        s = [rng.normal(0, rng.choice(scales), 3) for _ in range(3)]
+        r = [rng.normal(0, rng.choice(scales), 3) for _ in range(5)]
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        state = VehicleState(0.0, s[0], s[1], q, s[2])
+        ref = ReferenceSample(0.0, *r)
+        why = domain.out_of_domain(state, ref)
+        code = domain.check_inputs(0.0, s[0], s[1], q, s[2], *r, 0.0, 0.0, 0.0, math.nan, np.zeros(0), 0)
+        assert domain.REASONS[code] == (why or ""), (why, code)
+        n_out += why is not None
+    assert 300 < n_out < 2900  # both sides of the bounds were exercised
