@@ -24,9 +24,10 @@ feed-forward); "thesis" holds psi_d = 0, which is what App. C's q_d3 = 0 amounts
 level flight.
 
 ``theta`` is empty (no adaptive estimate). The PID integrators and the filtered D terms
-are the shell's state: ``step`` advances them by dt (sampled mode); ``law`` (continuous
-mode) uses them as they stand and does not advance them, so in continuous mode the
-cascade is the P/PD part with frozen integrators.
+are the shell's state (a CascadeMemory record): ``step`` advances them by dt (sampled
+mode); ``law`` (continuous mode) uses them as they stand and does not advance them, so in
+continuous mode the cascade is the P/PD part with frozen integrators. The kernel follows
+the layout of sitl_ctl/control/common.py (CascadeParams, CascadeMemory, CascadeOutput).
 """
 from __future__ import annotations
 

@@ -40,20 +40,26 @@ enter mu).
 
 Filtered mode (ControllerOptions.derivatives == "filtered", for flight data): mu_d', mu_d''
 and omega_a' are backward differences of the controller's own mu_d and omega_a over the
-ticks, each through a first-order low-pass at ``deriv_filter_hz`` (one tick late); the shell
-keeps the filters and ``step`` advances them.
+ticks, each through a first-order low-pass at ``deriv_filter_hz`` (one tick late); the
+filters live in the shell's FourStepMemory record and only the sampled ``step`` (dt > 0)
+advances them.
+
+The kernel (``four_step_kernel``) follows the layout of sitl_ctl/control/common.py: gains in
+a FourStepParams record, theta and the filters in FourStepMemory, the result in
+FourStepOutput; ``four_step_law`` is the law alone, for callers that integrate it with the
+plant (sitl_ctl/sim/continuous.py).
 
 Bounds (every adaptive estimate is bounded): sigma and nu are the thesis's leakage;
 on top, theta is projected into a band: I_hat_min <= I_hat <= I_hat_max, |rho_hat_k| <=
-rho_hat_max. In ``law`` the projection zeroes a rate that pushes an estimate out of its
-band (the projection operator); ``project`` clips.
+rho_hat_max. In the law the projection zeroes a rate that pushes an estimate out of its
+band (the projection operator); the sampled step clips after its Euler step (``project``).
 
 Extension (off in the thesis presets): ``e2_sat_m_s`` > 0 passes e2 through a smooth
 saturation where it enters -W e2 of (4.44), for sampled flight through a saturating mixer.
 
 Where the thesis is silent, the choices are written at the spot ("Choice:").
 
-What the printed law does (measured; tests/test_four_step.py and the gain presets' notes):
+What the printed law does (tests/test_four_step.py and the gain presets' notes show it):
 - With exact derivatives it tracks smooth references from zero error to nanometres in
   continuous time: the feed-forward is complete.
 - It is stiff. With the 4.2.1 gains a 3-5 cm initial error puts omega_e at 20-35 rad/s and
@@ -88,7 +94,6 @@ __all__ = ["FourStepGains", "FourStepController", "build", "four_step_kernel", "
            "four_step_reference", "THETA_SIZE", "FourStepParams", "FourStepMemory", "FourStepOutput"]
 
 THETA_SIZE = nn.N_WEIGHTS + 3  # rho_hat (27) + I_hat (3)
-_IH = nn.N_WEIGHTS  # index of I_hat in theta
 
 def _vec3(name: str, v) -> None:
     require(len(v) == 3 and all(math.isfinite(x) for x in v), f"{name} needs 3 finite values, got {v}")

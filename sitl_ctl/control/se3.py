@@ -43,7 +43,7 @@ from sitl_ctl.control.registry import ControllerKind, ControllerOptions, registe
 from sitl_ctl.frames import R_bi
 from sitl_ctl.model.params import VehicleParams
 from sitl_ctl.params import ParamError, from_mapping, require
-from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
+from sitl_ctl.records import ReferenceSample, VehicleState
 
 __all__ = ["SE3Gains", "SE3Controller", "build", "se3_kernel", "unit_derivs", "SE3Params", "SE3Output"]
 

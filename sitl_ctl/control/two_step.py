@@ -30,9 +30,9 @@ Slips and choices (docs/thesis-notes.md):
 - W and (A.23) hold for whatever T is applied; with thrust from outside W uses the given T.
 - u_i = tau_i / I^_i of (4.113) is computed as the bracket of (4.121)-(4.122) (it does not
   depend on I^_i), so the law needs no division by I^ and is exactly the thesis's for every
-  I^. In continuous time (4.119) can drive I^_z through zero for a few ms (measured with the
-  4.3.2 gains); the sampled shell's ``project`` keeps I^ >= I_HAT_MIN always, and inside a
-  band around the nominal inertia when ``projection`` is on.
+  I^. In continuous time (4.119) can drive I^_z through zero for a few ms with the 4.3.2
+  gains; the sampled step's projection (``project_kernel``) keeps I^ >= I_HAT_MIN always,
+  and inside a band around the nominal inertia when ``projection`` is on.
 
 The derivatives the law needs are exact along the model (ControllerOptions.derivatives =
 "exact"): omega_alpha depends on (t, P, V, Q) only, not on omega, so omega_alpha' is its
@@ -45,7 +45,12 @@ propagates value, first and second derivative through each stage:
     omega_alpha' = -W' Gamma e2 - W Gamma e2' - K_q q_e' + omega_d'      (4.128).
 "filtered" (for flight data) replaces omega_alpha' by a first-order-filtered backward
 difference of omega_alpha between ticks (time constant ``deriv_filter_tau_s``); the filter
-state lives in the sampled shell (``step``), so the pure ``law`` does not change it.
+state lives in the shell's TwoStepMemory record, which only the sampled ``step`` (dt > 0)
+advances, so the pure ``law`` does not change it.
+
+The kernel (``two_step_kernel``) follows the layout of sitl_ctl/control/common.py: gains in
+a TwoStepParams record, theta and the filter in TwoStepMemory, the result in TwoStepOutput,
+fields named as above.
 
 ``reference_law`` is a readable numpy version in the thesis's matrix forms ((C.5), (D.14),
 (A.19)) with omega_alpha' by complex-step differentiation of omega_alpha along the model; the
