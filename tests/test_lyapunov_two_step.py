@@ -45,12 +45,13 @@ def _ref_into(t, R, w, z, out):
 
 @jit
 def _stage(t, z, inertia, P, R, w, zz, mem, refbuf, zd):
-    """d/dt [x, theta] with the law evaluated here; returns the kernel's output record."""
+    """d/dt [x, theta] with the law evaluated here; returns the kernel's output (1,)."""
     _ref_into(t, R, w, zz, refbuf)
     x = z[:13]
     th = z[13:]
-    o = ts.two_step_kernel(t, x[0:3], x[3:6], x[6:10], x[10:13], refbuf[0], refbuf[1], refbuf[2],
-                           refbuf[3], refbuf[4], 0.0, 0.0, 0.0, math.nan, th, P, mem, 0.0)[0]
+    out = ts.two_step_kernel(t, x[0:3], x[3:6], x[6:10], x[10:13], refbuf[0], refbuf[1], refbuf[2],
+                             refbuf[3], refbuf[4], 0.0, 0.0, 0.0, math.nan, th, P, mem, 0.0)
+    o = out[0]  # a record points into ``out``; ``out`` is returned, so it outlives ``o``
     thrust = o.thrust_n
     q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
     w1, w2, w3 = x[10], x[11], x[12]
@@ -71,7 +72,7 @@ def _stage(t, z, inertia, P, R, w, zz, mem, refbuf, zd):
     zd[12] = ((ix - iy) * w1 * w2 + o.torque_nm[2]) / iz
     for i in range(6):
         zd[13 + i] = o.theta_dot[i]
-    return o
+    return out
 
 
 @jit
@@ -85,9 +86,10 @@ def _run(x0, theta0, inertia, dt, n, P, R, w, zz, law_sign):
     flags = 0.0
     t = 0.0
     for k in range(n + 1):
-        o = _stage(t, z, inertia, P, R, w, zz, mem, refbuf, k1)
-        flags = max(flags, o.tilt_limited, o.assumption1_guard, o.invalid_input)
-        Vs[k] = ts.lyapunov_kernel(o.e1, o.e2, o.q_e, o.omega_e, z[13:], P[0], inertia)
+        out = _stage(t, z, inertia, P, R, w, zz, mem, refbuf, k1)
+        # fields read as out[0].x: a record does not keep its array alive
+        flags = max(flags, out[0].tilt_limited, out[0].assumption1_guard, out[0].invalid_input)
+        Vs[k] = ts.lyapunov_kernel(out[0].e1, out[0].e2, out[0].q_e, out[0].omega_e, z[13:], P[0], inertia)
         ihat[k] = z[16:19]
         if k == n:
             break

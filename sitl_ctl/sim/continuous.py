@@ -15,7 +15,7 @@ import numpy as np
 
 from sitl_ctl._jit import jit
 from sitl_ctl.control.common import Inputs
-from sitl_ctl.control.four_step import FourStepOutput, four_step_law
+from sitl_ctl.control.four_step import FourStepMemory, FourStepOutput, four_step_law
 from sitl_ctl.control.reference import _step_kernel
 from sitl_ctl.model.dynamics import derivative as _plant_derivative
 
@@ -26,15 +26,26 @@ CL_COLS = ("t_s", "p_x", "p_y", "p_z", "e1_norm", "q_e_norm", "omega_e_norm", "I
 
 
 @jit
-def closed_loop_rk4(x0, theta0, t0, t_end, h, P, I_before, I_after, t_jump, ref_p0, ref_dp, ref_t0, ref_T,
+def _sumsq(a, b, c):
+    """a^2 + b^2 + c^2 summed left to right from 0, as np.sum of the squares does."""
+    s = 0.0
+    s += a ** 2
+    s += b ** 2
+    s += c ** 2
+    return s
+
+
+@jit
+def closed_loop_rk4(x0, theta0, t0, t_end, h, Params, I_before, I_after, t_jump, ref_p0, ref_dp, ref_t0, ref_T,
                     log_every):
     """Integrate plant + four-step law (+ theta) with RK4 at step h, the law evaluated at every
     stage (continuous time, as the thesis's Matlab ODE runs). Reference: the 9th-order smooth
     step of sitl_ctl.control.reference (ref_dp = 0: hover at ref_p0). The true inertia is
     I_before until t_jump, I_after from then on (section 4.4); the law is not told.
-    ``P`` is the controller's FourStepParams record (thrust commanded, thesis yaw, exact
-    derivatives). Returns (log (n, len(CL_COLS)), x, theta, ok): ok False if anything went
-    non-finite."""
+    ``Params`` is the controller's FourStepParams array (1,) (thrust commanded, thesis yaw,
+    exact derivatives). Returns (log (n, len(CL_COLS)), x, theta, ok): ok False if anything
+    went non-finite."""
+    P = Params[0]
     mass, g, lo, hi = P.mass, P.g, P.lo, P.hi
     n = int(round((t_end - t0) / h))
     n_log = n // log_every + 1
@@ -45,7 +56,9 @@ def closed_loop_rk4(x0, theta0, t0, t_end, h, P, I_before, I_after, t_jump, ref_
     z = np.empty(nx + 30)
     z[:nx] = x
     z[nx:] = th
-    ext = np.zeros(9)
+    # A record (``a[0]``) points into its array and does not keep it alive: numba frees an
+    # array after its last use, so fields are always read as ``a[0].field``.
+    mem = np.zeros(1, dtype=FourStepMemory)  # exact derivatives: the filters stay at zero
     zero3 = np.zeros(3)
     ok = True
     li = 0
@@ -73,26 +86,30 @@ def closed_loop_rk4(x0, theta0, t0, t_end, h, P, I_before, I_after, t_jump, ref_
             thz = zs[nx:].copy()
             for i in range(30):
                 thz[i] = min(max(thz[i], lo[i]), hi[i])
-            x = Inputs(ts, p, v, qn, w, r[0, 0:3].copy(), r[1, 0:3].copy(), r[2, 0:3].copy(), r[3, 0:3].copy(),
-                       r[4, 0:3].copy(), 0.0, 0.0, 0.0, math.nan)
-            out = np.zeros(1, dtype=FourStepOutput)[0]
-            four_step_law(out, x, thz, P, ext)
-            thd = out.theta_dot
+            p_d, v_d, a_d = r[0, 0:3].copy(), r[1, 0:3].copy(), r[2, 0:3].copy()
+            j_d, s_d = r[3, 0:3].copy(), r[4, 0:3].copy()
+            inp = Inputs(ts, p, v, qn, w, p_d, v_d, a_d, j_d, s_d, 0.0, 0.0, 0.0, math.nan)
+            rec = np.zeros(1, dtype=FourStepOutput)
+            four_step_law(rec[0], inp, thz, P, mem[0].ext)
             Itrue = I_before if ts < t_jump else I_after
-            xd = _plant_derivative(zs[:nx], out.thrust_n, out.torque_nm.copy(), mass, g, Itrue, 0.0, zero3)
+            tau = np.empty(3)
+            for i in range(3):
+                tau[i] = rec[0].torque_nm[i]
+            xd = _plant_derivative(zs[:nx], rec[0].thrust_n, tau, mass, g, Itrue, 0.0, zero3)
             ks[stage, :nx] = xd
-            ks[stage, nx:] = thd
+            for i in range(30):
+                ks[stage, nx + i] = rec[0].theta_dot[i]
             if stage == 0 and k % log_every == 0:
                 log[li, 0] = t
                 log[li, 1:4] = p
-                log[li, 4] = math.sqrt(np.sum(out.e1 ** 2))
-                log[li, 5] = math.sqrt(np.sum(out.q_e[1:4] ** 2))
-                log[li, 6] = math.sqrt(np.sum(out.omega_e ** 2))
+                log[li, 4] = math.sqrt(_sumsq(rec[0].e1[0], rec[0].e1[1], rec[0].e1[2]))
+                log[li, 5] = math.sqrt(_sumsq(rec[0].q_e[1], rec[0].q_e[2], rec[0].q_e[3]))
+                log[li, 6] = math.sqrt(_sumsq(rec[0].omega_e[0], rec[0].omega_e[1], rec[0].omega_e[2]))
                 log[li, 7:10] = thz[27:30]
                 log[li, 10] = math.sqrt(np.sum(thz[0:27] ** 2))
-                log[li, 11] = out.V4
-                log[li, 12] = np.max(np.abs(out.torque_nm))
-                log[li, 13] = out.thrust_n
+                log[li, 11] = rec[0].V4
+                log[li, 12] = max(abs(tau[0]), abs(tau[1]), abs(tau[2]))
+                log[li, 13] = rec[0].thrust_n
                 log[li, 14] = math.degrees(math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (qn[1] ** 2 + qn[2] ** 2)))))
                 log[li, 15] = math.sqrt(np.sum(w ** 2))
                 li += 1
@@ -124,6 +141,6 @@ def simulate_four_step_rk4(ctl, x0, t_end_s: float, h_s: float, log_every: int =
     P = ctl._P.copy()
     P["use_yaw"], P["exact"] = False, True
     log, x, th, ok = closed_loop_rk4(np.asarray(x0, dtype=float), ctl.theta.copy(), 0.0, float(t_end_s), float(h_s),
-                                     P[0], I_before, I_after, float(t_jump_s), p0, dp, float(step_t0_s),
+                                     P, I_before, I_after, float(t_jump_s), p0, dp, float(step_t0_s),
                                      float(step_duration_s), int(log_every))
     return {name: log[:, i] for i, name in enumerate(CL_COLS)}, x, th, ok
