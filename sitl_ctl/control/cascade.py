@@ -412,20 +412,22 @@ class CascadeController:
         o = cascade_kernel(t_s, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, ref.p, ref.v, ref.a,
                            ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acc_rad_s2, thrust_arg(thrust_n),
                            self.theta, self._P, self._M, dt)
-        return baseline_output(self, t_s, o, {"tilt_limited": float(o["tilt_limited"][0]),
-                                              "i_vel": o["i_vel"][0], "i_rate": o["i_rate"][0]})
+        r = o.reshape(())  # 0-d: r[name] is the field itself
+        return baseline_output(self, t_s, r, {"tilt_limited": float(r["tilt_limited"]),
+                                              "i_vel": r["i_vel"], "i_rate": r["i_rate"]})
 
 
-def baseline_output(ctl, t_s, o, internals: dict) -> ControlOutput:
-    """ControlOutput of a baseline's output record; on invalid input only the flag in internals."""
-    if o["invalid_input"][0]:
-        ctl.last_invalid_reason = REASONS[int(o["reason"][0])]
+def baseline_output(ctl, t_s, r, internals: dict) -> ControlOutput:
+    """ControlOutput of a baseline's 0-d output record ``r``; on invalid input only the flag in
+    internals. ``r[name]`` is a view of the record's fresh storage, so nothing is copied."""
+    if r["invalid_input"]:
+        ctl.last_invalid_reason = REASONS[int(r["reason"])]
         internals = {"invalid_input": 1.0}
         t_s = float(t_s) if math.isfinite(t_s) else 0.0
     else:
         internals["invalid_input"] = 0.0
-    return ControlOutput(t_s, float(o["thrust_n"][0]), o["torque_nm"][0], o["q_d"][0], o["omega_cmd"][0],
-                         o["mu_d"][0], internals)
+    return ControlOutput(t_s, float(r["thrust_n"]), r["torque_nm"], r["q_d"], r["omega_cmd"],
+                         r["mu_d"], internals)
 
 
 def build(vehicle: VehicleParams, gains: Mapping, options: ControllerOptions = ControllerOptions()) -> CascadeController:

@@ -669,24 +669,25 @@ class FourStepController:
         return self._output(t_s, o)  # invalid input: theta and the filters were left as they were
 
     def _output(self, t_s, o) -> ControlOutput:
-        if o["invalid_input"][0]:
-            self.last_invalid_reason = REASONS[int(o["reason"][0])]
-            return ControlOutput(float(t_s) if math.isfinite(t_s) else 0.0, float(o["thrust_n"][0]),
-                                 o["torque_nm"][0], o["q_d"][0], o["omega_alpha"][0], o["mu_d"][0],
+        r = o.reshape(())  # 0-d: r[name] is the field itself, a view
+        if r["invalid_input"]:
+            self.last_invalid_reason = REASONS[int(r["reason"])]
+            return ControlOutput(float(t_s) if math.isfinite(t_s) else 0.0, float(r["thrust_n"]),
+                                 r["torque_nm"], r["q_d"], r["omega_alpha"], r["mu_d"],
                                  {"invalid_input": 1.0})
-        th = o["theta"][0]
+        th = r["theta"]
         internals = {
-            "e1": o["e1"][0], "e2": o["e2"][0], "q_e": o["q_e"][0], "omega_e": o["omega_e"][0],
-            "omega_alpha": o["omega_alpha"][0], "omega_alpha_dot": o["omega_alpha_dot"][0],
-            "omega_d": o["omega_d"][0], "omega_d_dot": o["omega_d_dot"][0], "alpha1_dot": o["alpha1_dot"][0],
-            "mu_d_dot": o["mu_d_dot"][0], "mu_d_ddot": o["mu_d_ddot"][0], "mu_d_eff": o["mu_d_eff"][0],
-            "f_hat": o["f_hat"][0], "I_hat": th[27:30], "rho_hat_norm": o["rho_hat_norm"][0],
-            "V4": float(o["V4"][0]), "V5": float(o["V5"][0]), "V": float(o["V"][0]),
-            "tilt_limited": float(o["tilt_limited"][0]), "fz_guard": float(o["fz_guard"][0]),
-            "thrust_floor": float(o["thrust_floor"][0]), "invalid_input": 0.0,
+            "e1": r["e1"], "e2": r["e2"], "q_e": r["q_e"], "omega_e": r["omega_e"],
+            "omega_alpha": r["omega_alpha"], "omega_alpha_dot": r["omega_alpha_dot"],
+            "omega_d": r["omega_d"], "omega_d_dot": r["omega_d_dot"], "alpha1_dot": r["alpha1_dot"],
+            "mu_d_dot": r["mu_d_dot"], "mu_d_ddot": r["mu_d_ddot"], "mu_d_eff": r["mu_d_eff"],
+            "f_hat": r["f_hat"], "I_hat": th[27:30], "rho_hat_norm": r["rho_hat_norm"],
+            "V4": float(r["V4"]), "V5": float(r["V5"]), "V": float(r["V"]),
+            "tilt_limited": float(r["tilt_limited"]), "fz_guard": float(r["fz_guard"]),
+            "thrust_floor": float(r["thrust_floor"]), "invalid_input": 0.0,
         }
-        return ControlOutput(t_s, float(o["thrust_n"][0]), o["torque_nm"][0], o["q_d"][0], o["omega_alpha"][0],
-                             o["mu_d"][0], internals)
+        return ControlOutput(t_s, float(r["thrust_n"]), r["torque_nm"], r["q_d"], r["omega_alpha"],
+                             r["mu_d"], internals)
 
 
 def build(vehicle: VehicleParams, gains: Mapping, options: ControllerOptions = ControllerOptions()) -> FourStepController:

@@ -282,7 +282,8 @@ class SE3Controller:
         o = se3_kernel(t_s, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, ref.p, ref.v, ref.a,
                        ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acc_rad_s2, thrust_arg(thrust_n),
                        self.theta, self._P, self._M, 0.0)
-        return baseline_output(self, t_s, o, {"tilt_limited": float(o["tilt_limited"][0])}), np.zeros(0)
+        r = o.reshape(())  # 0-d: r[name] is the field itself
+        return baseline_output(self, t_s, r, {"tilt_limited": float(r["tilt_limited"])}), np.zeros(0)
 
     def step(self, t_s, state, ref, dt_s, thrust_n=None):
         if not (dt_s > 0 and math.isfinite(dt_s)):

@@ -178,7 +178,7 @@ def _safe_output(r, mass, g, thrust_given, theta, code):
         r.thrust_n = thrust_given
     else:
         r.thrust_n = mass * g if (math.isfinite(mass) and math.isfinite(g)) else 0.0
-    for i in range(theta.shape[0]):
+    for i in range(min(theta.shape[0], 6)):
         if math.isfinite(theta[i]):
             r.theta[i] = theta[i]
     r.invalid_input = 1.0
@@ -516,32 +516,33 @@ class TwoStepController:
                                      np.asarray(theta, float), self._P[0], np.asarray(true_inertia, float)))
 
     def _output(self, t_s: float, o: np.ndarray) -> ControlOutput:
-        invalid = float(o["invalid_input"][0])
-        th = o["theta"][0]
+        r = o.reshape(())  # 0-d: r[name] is the field itself, a view
+        invalid = float(r["invalid_input"])
+        th = r["theta"]
         internals = {
-            "e1": o["e1"][0],
-            "e2": o["e2"][0],
-            "q_e": o["q_e"][0],
-            "omega_e": o["omega_e"][0],
-            "omega_alpha": o["omega_alpha"][0],
-            "omega_alpha_dot": o["omega_alpha_dot"][0],
-            "omega_d": o["omega_d"][0],
-            "mu_d_eff": o["mu_d_eff"][0],
+            "e1": r["e1"],
+            "e2": r["e2"],
+            "q_e": r["q_e"],
+            "omega_e": r["omega_e"],
+            "omega_alpha": r["omega_alpha"],
+            "omega_alpha_dot": r["omega_alpha_dot"],
+            "omega_d": r["omega_d"],
+            "mu_d_eff": r["mu_d_eff"],
             "delta_hat": th[0:3],
             "I_hat": th[3:6],
-            "tilt_limited": float(o["tilt_limited"][0]),
-            "assumption1_guard": float(o["assumption1_guard"][0]),
-            "thrust_floor": float(o["thrust_floor"][0]),
+            "tilt_limited": float(r["tilt_limited"]),
+            "assumption1_guard": float(r["assumption1_guard"]),
+            "thrust_floor": float(r["thrust_floor"]),
             "invalid_input": invalid,
         }
         if invalid:
-            self.last_invalid_reason = REASONS[int(o["reason"][0])]
+            self.last_invalid_reason = REASONS[int(r["reason"])]
         elif self.true_inertia is not None:
-            internals["V"] = float(lyapunov_kernel(o["e1"][0], o["e2"][0], o["q_e"][0], o["omega_e"][0], th,
+            internals["V"] = float(lyapunov_kernel(r["e1"], r["e2"], r["q_e"], r["omega_e"], th,
                                                    self._P[0], np.asarray(self.true_inertia, float)))
-        omega_alpha = o["omega_alpha"][0]
-        return ControlOutput(t_s, float(o["thrust_n"][0]), o["torque_nm"][0], o["q_d"][0], omega_alpha,
-                             o["mu_d"][0], internals)
+        omega_alpha = r["omega_alpha"]
+        return ControlOutput(t_s, float(r["thrust_n"]), r["torque_nm"], r["q_d"], omega_alpha,
+                             r["mu_d"], internals)
 
 
 def build(vehicle: VehicleParams, gains_mapping, options: ControllerOptions = ControllerOptions()):
