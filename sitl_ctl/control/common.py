@@ -16,8 +16,12 @@ How a controller is laid out (two_step.py, four_step.py, cascade.py, se3.py):
   The records' arrays are passed one by one, not in a NamedTuple, because numba types flat
   arrays in its C dispatcher and a NamedTuple of arrays in Python (microseconds per call);
   inside the kernel they become an ``Inputs`` NamedTuple at once.
-- The shell turns the output record into a ControlOutput. ``out[name][0]`` is a view of the
-  record's storage, which is fresh for every call, so no copy is needed.
+- The shell turns the output record into a ControlOutput: ``r = out.reshape(())`` and
+  ``r[name]`` is a view of the record's storage, which is fresh for every call, so no copy
+  is needed.
+- Inside compiled code a record ``a[0]`` points into its array and does not keep it alive
+  (numba frees an array after its last use): keep using the array, ``a[0].field``, for as
+  long as the record is read.
 """
 from __future__ import annotations
 
