@@ -87,3 +87,16 @@ def test_compiled_domain_check_equals_the_readable_one():
         assert domain.REASONS[code] == (why or ""), (why, code)
         n_out += why is not None
     assert 300 < n_out < 2900  # both sides of the bounds were exercised
+
+
+@pytest.mark.parametrize("kind", ["two-step", "four-step"])
+def test_theta_is_a_snapshot_not_the_shells_storage(kind):
+    """A logger that keeps ``ctl.theta`` keeps that tick's values: the step updates its own
+    storage in place, so ``theta`` hands out a copy."""
+    ctl = build_controller(kind, VEH)
+    before = ctl.theta
+    kept = before.copy()
+    for k in range(5):
+        ctl.step(0.01 * k, _state(p=(0.3, -0.2, -1.0), w=(0.2, -0.1, 0.05)), HOLD, 0.01)
+    assert np.array_equal(before, kept)
+    assert not np.array_equal(ctl.theta, kept)  # the estimates did move

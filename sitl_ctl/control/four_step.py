@@ -632,8 +632,8 @@ class FourStepController:
 
     @property
     def theta(self) -> np.ndarray:
-        """The estimates the next ``step`` uses (the shell's storage: do not write into it)."""
-        return self._theta
+        """The estimates the next ``step`` uses: a copy, since ``step`` updates its storage in place."""
+        return self._theta.copy()
 
     @theta.setter
     def theta(self, value) -> None:

@@ -468,8 +468,8 @@ class TwoStepController:
 
     @property
     def theta(self) -> np.ndarray:
-        """The estimates the next ``step`` uses (the shell's storage: do not write into it)."""
-        return self._theta
+        """The estimates the next ``step`` uses: a copy, since ``step`` updates its storage in place."""
+        return self._theta.copy()
 
     @theta.setter
     def theta(self, value) -> None:
