@@ -100,3 +100,37 @@ def test_theta_is_a_snapshot_not_the_shells_storage(kind):
         ctl.step(0.01 * k, _state(p=(0.3, -0.2, -1.0), w=(0.2, -0.1, 0.05)), HOLD, 0.01)
     assert np.array_equal(before, kept)
     assert not np.array_equal(ctl.theta, kept)  # the estimates did move
+
+
+def test_kernels_also_run_without_the_compiler(tmp_path):
+    """SITL_CTL_NO_JIT=1 runs the kernels in CPython (steppable in pdb): the records must read
+    by attribute there too, and give the compiled results to rounding."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "run.py"
+    script.write_text(
+        "import numpy as np\n"
+        "from sitl_ctl.control.registry import build_controller, ControllerOptions\n"
+        "from sitl_ctl.model.params import load_vehicle\n"
+        "from sitl_ctl.records import VehicleState, ReferenceSample\n"
+        "v = load_vehicle()\n"
+        "s = VehicleState(0.0, np.array([0.1, -0.2, -1.1]), np.array([0.1, 0, 0]), np.array([0.99, 0.05, 0.0, 0.1]),"
+        " np.array([0.1, -0.2, 0.05]))\n"
+        "r = ReferenceSample.hold(0.0, (0, 0, -1))\n"
+        "out = []\n"
+        "for k in ('four-step', 'two-step', 'cascade', 'se3'):\n"
+        "    for opts in (ControllerOptions(), ControllerOptions(derivatives='filtered', yaw_mode='setpoint')):\n"
+        "        c = build_controller(k, v, options=opts)\n"
+        "        for i in range(3):\n"
+        "            co = c.step(0.01 * i, s, r, 0.01, None if i % 2 else 5.0)\n"
+        "        out.extend([co.thrust_n, *co.torque_nm, *co.q_d, *np.ravel(c.theta)])\n"
+        "np.save(__import__('sys').argv[1], np.array(out))\n")
+    res = {}
+    for jit in ("0", "1"):
+        env = dict(os.environ, SITL_CTL_NO_JIT=jit)
+        dest = tmp_path / f"out{jit}.npy"
+        subprocess.run([sys.executable, str(script), str(dest)], env=env, check=True, timeout=600)
+        res[jit] = np.load(dest)
+    np.testing.assert_allclose(res["1"], res["0"], rtol=1e-9, atol=1e-12)

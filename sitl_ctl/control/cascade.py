@@ -38,7 +38,7 @@ from typing import Mapping
 import numpy as np
 
 from sitl_ctl._jit import jit
-from sitl_ctl.control.common import Inputs, YawMode, thrust_arg, yaw_mode_of
+from sitl_ctl.control.common import Inputs, YawMode, record_dtype, thrust_arg, yaw_mode_of
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qinv, qmul
@@ -210,7 +210,7 @@ def _lpf_alpha(dt, cutoff_hz):
 
 
 # The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
-CascadeParams = np.dtype([
+CascadeParams = record_dtype([
     ("pos_p_xy", "f8"), ("pos_p_z", "f8"), ("max_speed_xy", "f8"), ("max_speed_z", "f8"),
     ("vel_p_xy", "f8"), ("vel_i_xy", "f8"), ("vel_d_xy", "f8"), ("vel_p_z", "f8"), ("vel_i_z", "f8"),
     ("vel_d_z", "f8"), ("vel_imax", "f8"), ("vel_d_filter_hz", "f8"),
@@ -219,13 +219,13 @@ CascadeParams = np.dtype([
     ("J", "f8", 3),  # nominal inertia of the rate loop (kg m^2)
     ("tan_max", "f8"), ("mass", "f8"), ("g", "f8"), ("use_yaw", "?"),
 ])
-CascadeMemory = np.dtype([
+CascadeMemory = record_dtype([
     ("i_vel", "f8", 3), ("d_vel", "f8", 3),  # velocity PID: integrator, filtered D
     ("i_rate", "f8", 3), ("d_rate", "f8", 3),  # rate PID: integrator, filtered D
     ("e_vel_prev", "f8", 3), ("e_rate_prev", "f8", 3),  # the previous step's errors (for D)
     ("primed", "?"),  # False until the first step after reset: the D terms then do not kick
 ])
-CascadeOutput = np.dtype([
+CascadeOutput = record_dtype([
     ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4), ("omega_cmd", "f8", 3),
     ("mu_d", "f8", 3),  # the acceleration the limited thrust vector realises
     ("tilt_limited", "f8"), ("i_vel", "f8", 3), ("i_rate", "f8", 3),

@@ -31,9 +31,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sitl_ctl._jit import JIT_ENABLED
 from sitl_ctl.params import ParamError
 
-__all__ = ["YawMode", "Derivatives", "yaw_mode_of", "derivatives_of", "Inputs", "thrust_arg", "LEVEL_Q"]
+__all__ = ["YawMode", "Derivatives", "yaw_mode_of", "derivatives_of", "Inputs", "thrust_arg", "LEVEL_Q",
+           "record_dtype"]
 
 LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
 
@@ -86,6 +88,14 @@ class Inputs(NamedTuple):
     yaw_rate: float
     yaw_acc: float
     thrust_n: float  # NaN: thrust commanded by the law; else the given (pilot's) thrust
+
+
+def record_dtype(fields) -> np.dtype:
+    """The structured dtype of a kernel record. Compiled, numba reads fields as attributes;
+    with SITL_CTL_NO_JIT the kernels run in CPython, where only np.record scalars have
+    attribute access, so the dtype is made of np.record there."""
+    dt = np.dtype(fields)
+    return dt if JIT_ENABLED else np.dtype((np.record, dt))
 
 
 def thrust_arg(thrust_n: float | None) -> float:

@@ -82,7 +82,7 @@ import numpy as np
 from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as att
 from sitl_ctl.control import nn
-from sitl_ctl.control.common import Derivatives, Inputs, YawMode, derivatives_of, thrust_arg, yaw_mode_of
+from sitl_ctl.control.common import Derivatives, Inputs, YawMode, derivatives_of, record_dtype, thrust_arg, yaw_mode_of
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr, qmul
@@ -162,7 +162,7 @@ class FourStepGains:
 
 
 # The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
-FourStepParams = np.dtype([
+FourStepParams = record_dtype([
     ("Kp", "f8"), ("K1", "f8", 3), ("K2", "f8", 3), ("K3", "f8", 3), ("K4", "f8", 3),  # (4.10)-(4.78)
     ("sigma", "f8", 3), ("gamma", "f8", 3), ("lam", "f8", 3), ("nu", "f8", 3),  # (4.63), (4.67)
     ("nn_width", "f8"), ("activation", "i8"), ("ca", "f8", 9), ("cb", "f8", 9),  # the NN (4.55)
@@ -173,12 +173,12 @@ FourStepParams = np.dtype([
     ("I_ref", "f8", 3),  # the inertia V5 is reported against (the law never sees it)
     ("theta0", "f8", THETA_SIZE), ("lo", "f8", THETA_SIZE), ("hi", "f8", THETA_SIZE),
 ])
-FourStepMemory = np.dtype([
+FourStepMemory = record_dtype([
     ("theta", "f8", THETA_SIZE),  # [rho_hat (27), I_hat (3)]
     # "filtered" derivatives: ext = [mu_d', mu_d'', omega_a'] and the previous tick's mu_d, omega_a
     ("ext", "f8", 9), ("primed", "?"), ("prev_mu_d", "f8", 3), ("prev_wa", "f8", 3),
 ])
-FourStepOutput = np.dtype([
+FourStepOutput = record_dtype([
     ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4),  # T, tau (4.78), Q_d
     ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", THETA_SIZE),  # (4.44), (4.23)
     ("e1", "f8", 3), ("e2", "f8", 3), ("q_e", "f8", 4), ("omega_e", "f8", 3),

@@ -37,7 +37,7 @@ import numpy as np
 
 from sitl_ctl._jit import jit
 from sitl_ctl.control.cascade import baseline_output, rotation_to_q, safe_output_into
-from sitl_ctl.control.common import Inputs, YawMode, thrust_arg, yaw_mode_of
+from sitl_ctl.control.common import Inputs, YawMode, record_dtype, thrust_arg, yaw_mode_of
 from sitl_ctl.control.domain import BAD_RESULT, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_bi
@@ -108,12 +108,12 @@ def _vee_skew_part(M):
 
 
 # The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
-SE3Params = np.dtype([
+SE3Params = record_dtype([
     ("k_x", "f8", 3), ("k_v", "f8", 3), ("k_R", "f8", 3), ("k_W", "f8", 3),
     ("J", "f8", 3),  # nominal inertia (kg m^2)
     ("mass", "f8"), ("g", "f8"), ("tan_max", "f8"), ("use_yaw", "?"),
 ])
-SE3Output = np.dtype([
+SE3Output = record_dtype([
     ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4), ("omega_cmd", "f8", 3),  # f, M, R_d, W_d
     ("mu_d", "f8", 3),  # what A asks for, (A + m g e3)/m
     ("tilt_limited", "f8"), ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]

@@ -66,7 +66,7 @@ import numpy as np
 from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as _att
 from sitl_ctl.control.attitude import desired_attitude_kernel, h_jet, kbar, kbar_dot
-from sitl_ctl.control.common import Derivatives, Inputs, YawMode, derivatives_of, thrust_arg, yaw_mode_of
+from sitl_ctl.control.common import Derivatives, Inputs, YawMode, derivatives_of, record_dtype, thrust_arg, yaw_mode_of
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr
@@ -128,7 +128,7 @@ class TwoStepGains:
 
 
 # The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
-TwoStepParams = np.dtype([
+TwoStepParams = record_dtype([
     ("eps1", "f8"), ("eps2", "f8"), ("eps3", "f8"), ("eps4", "f8"), ("k1", "f8"),  # (4.86), (4.87)
     ("k2", "f8", 3), ("kq", "f8", 3), ("ku", "f8", 3),  # K2 (4.93), K_q (4.106), K_u (4.122)
     ("gamma", "f8", 3), ("gamma_e2", "f8", 3), ("lam", "f8", 3),  # (4.110), (4.87), (4.119)
@@ -138,12 +138,12 @@ TwoStepParams = np.dtype([
     ("use_yaw", "?"), ("exact", "?"), ("adapt", "?"), ("projection", "?"),
     ("theta0", "f8", 6), ("lo", "f8", 6), ("hi", "f8", 6),  # initial estimates and the band of ``project``
 ])
-TwoStepMemory = np.dtype([
+TwoStepMemory = record_dtype([
     ("theta", "f8", 6),  # [delta^ (3), I^ (3)]
     # "filtered" derivatives: the previous tick's time, omega_alpha and filtered omega_alpha'
     ("filt_valid", "?"), ("filt_t", "f8"), ("filt_wa", "f8", 3), ("filt_wad", "f8", 3),
 ])
-TwoStepOutput = np.dtype([
+TwoStepOutput = record_dtype([
     ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4),  # T (D.2), tau (4.122), Q_d
     ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", 6),  # (4.106), (4.93), (4.115), (4.119)
     ("e1", "f8", 3), ("e2", "f8", 3), ("q_e", "f8", 4), ("omega_e", "f8", 3), ("omega_d", "f8", 3),
