@@ -279,16 +279,19 @@ class SE3Controller:
         return np.asarray(theta, dtype=float).copy()
 
     def law(self, t_s, state, ref, theta, thrust_n=None):
-        o = se3_kernel(t_s, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, ref.p, ref.v, ref.a,
-                       ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acc_rad_s2, thrust_arg(thrust_n),
-                       self.theta, self._P, self._M, 0.0)
-        r = o.reshape(())  # 0-d: r[name] is the field itself
-        return baseline_output(self, t_s, r, {"tilt_limited": float(r["tilt_limited"])}), np.zeros(0)
+        return self._run(t_s, state, ref, thrust_n), np.zeros(0)
 
     def step(self, t_s, state, ref, dt_s, thrust_n=None):
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ParamError(f"dt_s must be > 0, got {dt_s}")
-        return self.law(t_s, state, ref, self.theta, thrust_n)[0]
+        return self._run(t_s, state, ref, thrust_n)  # no state: the step is the law
+
+    def _run(self, t_s, state, ref, thrust_n):
+        o = se3_kernel(t_s, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, ref.p, ref.v, ref.a,
+                       ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acc_rad_s2, thrust_arg(thrust_n),
+                       self.theta, self._P, self._M, 0.0)
+        r = o.reshape(())  # 0-d: r[name] is the field itself
+        return baseline_output(self, t_s, r, {"tilt_limited": float(r["tilt_limited"])})
 
 
 def build(vehicle: VehicleParams, gains: Mapping, options: ControllerOptions = ControllerOptions()) -> SE3Controller:
