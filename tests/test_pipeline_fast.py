@@ -239,3 +239,27 @@ def test_tick_without_a_log_sends_the_same_bytes_and_each_is_the_plain_encoding(
         bare.on_message(t, m)
     assert n > 200
     assert logged.t_vehicle_s == bare.t_vehicle_s and logged.messages_in == bare.messages_in
+
+
+def test_sensor_timing_is_settled_once_for_the_vehicles_autopilot():
+    """auto -> ArduPilot's stamp meaning for an ArduPilot vehicle, as stamped for PX4; fixed
+    before the first message so a replay built from the final config decodes the same."""
+    from sitl_ctl.link.decode import ARDUPILOT_TIMING
+
+    p = Pipeline(PipelineConfig(estimator="ecf", sensor_timing="auto"))
+    assert p.decoder.gps_delay_s == 0.0
+    p.resolve_sensor_timing("ardupilot")
+    assert p.config.sensor_timing == "ardupilot"
+    assert (p.decoder.gps_delay_s, p.decoder.mag_delay_s) == (ARDUPILOT_TIMING["gps_delay_s"],
+                                                              ARDUPILOT_TIMING["mag_delay_s"])
+    again = Pipeline(PipelineConfig.from_dict(p.config.to_dict()))  # what a replay builds
+    assert again.decoder.gps_delay_s == p.decoder.gps_delay_s
+    px4 = Pipeline(PipelineConfig(sensor_timing="auto"))
+    px4.resolve_sensor_timing("px4")
+    assert px4.config.sensor_timing == "as-stamped" and px4.decoder.gps_delay_s == 0.0
+    late = Pipeline(PipelineConfig(sensor_timing="auto"))
+    late.messages_in = 1
+    with pytest.raises(RuntimeError):
+        late.resolve_sensor_timing("ardupilot")
+    with pytest.raises(ValueError, match="sensor_timing"):
+        PipelineConfig(sensor_timing="gps-late")

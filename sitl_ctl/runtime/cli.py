@@ -122,7 +122,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
     cfg = PipelineConfig(output=output, controller=controller, gains=gains, trajectory=trajectory,
                          trajectory_kw=dict(trajectory_kw or {}), rate_hz=rate_hz,
                          time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run,
-                         altitude=altitude)
+                         altitude=altitude, sensor_timing="as-stamped" if connect is None else "auto")
     from sitl_ctl.runtime.session import claim_log_dir
 
     log_dir = claim_log_dir(Path(log_dir) if log_dir else _default_log_dir(), overwrite)

@@ -75,6 +75,11 @@ class PipelineConfig:
     dry_run: bool = False
     altitude: str | None = None  # pilot | hold | auto (sitl_ctl.control.altitude); None = the output's default
     autopilot: str = "ardupilot"  # whose thrust semantics (ardupilot: angle boost; px4), set at preflight
+    # What the GPS and compass stamps mean (link.decode): "as-stamped" (the embedded vehicle,
+    # the simulator: stamps are measurement times), "ardupilot" (ARDUPILOT_TIMING: GPS_RAW_INT
+    # stamped when the fix arrived, a compass reading the mean of the last 0.1 s), or "auto":
+    # ardupilot for an ArduPilot vehicle, as-stamped otherwise, fixed at its first message.
+    sensor_timing: str = "as-stamped"
 
     def __post_init__(self) -> None:
         OutputMode(self.output)
@@ -89,6 +94,8 @@ class PipelineConfig:
         if self.output == OutputMode.ANGLES.value and self.altitude != AltitudeMode.PILOT.value:
             raise ValueError(f"--altitude {self.altitude} needs --output rates or motors: angles leaves the "
                              "throttle to the pilot (in ALT_HOLD the autopilot holds the altitude on it)")
+        if self.sensor_timing not in ("as-stamped", "ardupilot", "auto"):
+            raise ValueError(f"sensor_timing must be as-stamped, ardupilot or auto, got {self.sensor_timing!r}")
         if self.autopilot not in ("ardupilot", "px4"):
             raise ValueError(f"autopilot must be 'ardupilot' or 'px4', got {self.autopilot!r}")
         if self.time_base not in ("wall", "lockstep"):
@@ -296,6 +303,7 @@ class Pipeline:
         # difference of low-passed positions, ~0.5 s late at the 0.3 Hz cutoff, and there is
         # no gravity aiding: measured, the circle then ended on the 5 m tracking bound at 6.9 s.
         self.decoder = Decoder(gps_raw_velocity=config.estimator == "ecf")
+        self._apply_sensor_timing()
         # The ECF's position is the RC low-pass of the GPS (thesis 1.7). LOCAL_POSITION_NED is
         # the autopilot's own EKF estimate: fed to the same filter it is a second position
         # source with another origin (the EKF's, not the first fix) and newer stamps than the
@@ -378,6 +386,24 @@ class Pipeline:
         return Pipeline(PipelineConfig.from_dict(d))
 
     # -- input --------------------------------------------------------------------------
+    def _apply_sensor_timing(self) -> None:
+        from sitl_ctl.link.decode import ARDUPILOT_TIMING
+
+        timing = ARDUPILOT_TIMING if self.config.sensor_timing == "ardupilot" else {}
+        self.decoder.gps_delay_s = float(timing.get("gps_delay_s", 0.0))
+        self.decoder.mag_delay_s = float(timing.get("mag_delay_s", 0.0))
+
+    def resolve_sensor_timing(self, autopilot: str) -> None:
+        """Settle ``sensor_timing="auto"`` for the vehicle's autopilot ("ardupilot", "px4",
+        ...) before its first message is fed, so that a replay built from the final config
+        decodes every message as the live pipeline did."""
+        if self.config.sensor_timing != "auto":
+            return
+        if self.messages_in:
+            raise RuntimeError("the sensor timing is fixed once messages have been fed")
+        self.config = replace(self.config, sensor_timing="ardupilot" if autopilot == "ardupilot" else "as-stamped")
+        self._apply_sensor_timing()
+
     def on_message(self, t_rx_s: float, msg) -> None:
         """Feed one received message (t_rx_s unused by the math: see the module docstring)."""
         if msg.get_srcSystem() != self.config.target_system:

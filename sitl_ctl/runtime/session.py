@@ -350,6 +350,9 @@ class Session:
             if self.pipeline is not None and self.pipeline.config.target_system != tsys:
                 self.pipeline.set_vehicle_params(self.pipeline.config.vehicle_params, tsys,
                                                  self.link.target_component)
+            if self.pipeline is not None and self.pipeline.config.sensor_timing == "auto" and self.link.vehicle:
+                self.pipeline.resolve_sensor_timing(self.link.vehicle.autopilot)
+                self.cfg = self.pipeline.config
             mtype = msg.get_type()
             self.counts[mtype] = self.counts.get(mtype, 0) + 1
             self.last_rx[mtype] = t_rx
