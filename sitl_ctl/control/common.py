@@ -90,3 +90,27 @@ def thrust_arg(thrust_n: float | None) -> float:
         return math.nan
     t = float(thrust_n)
     return math.inf if t != t else t
+
+
+class ThetaInMemory:
+    """For a controller whose adaptive estimates θ live in its kernel's Memory record (field
+    ``theta``), updated in place by ``step``: ``theta`` hands out a copy (a log row keeps the
+    value of its tick), and setting it writes into the record."""
+
+    _theta: np.ndarray
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The estimates the next ``step`` uses: a copy, since ``step`` updates its storage in place."""
+        return self._theta.copy()
+
+    @theta.setter
+    def theta(self, value) -> None:
+        self._theta[:] = value
+
+    def _new_memory(self, dtype: np.dtype, theta0: np.ndarray) -> None:
+        """A zeroed Memory record of ``dtype`` with θ = ``theta0``."""
+        self._M = np.zeros(1, dtype=dtype)
+        self._theta = self._M["theta"][0]
+        self._theta[:] = theta0
+

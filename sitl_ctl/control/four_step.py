@@ -82,7 +82,8 @@ import numpy as np
 from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as att
 from sitl_ctl.control import nn
-from sitl_ctl.control.common import Derivatives, Inputs, YawMode, derivatives_of, record_dtype, thrust_arg, yaw_mode_of
+from sitl_ctl.control.common import (Derivatives, Inputs, ThetaInMemory, YawMode, derivatives_of, record_dtype,
+                                     thrust_arg, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr, qmul
@@ -605,7 +606,7 @@ def four_step_reference(state: VehicleState, ref: ReferenceSample, theta: np.nda
 # ---------------------------------------------------------------------------------------
 
 
-class FourStepController:
+class FourStepController(ThetaInMemory):
     """The four-step controller behind the Controller protocol."""
 
     name = "four-step"
@@ -630,19 +631,8 @@ class FourStepController:
     def initial_theta(self) -> np.ndarray:
         return np.r_[np.full(27, self.gains.rho_hat0), self._I0]
 
-    @property
-    def theta(self) -> np.ndarray:
-        """The estimates the next ``step`` uses: a copy, since ``step`` updates its storage in place."""
-        return self._theta.copy()
-
-    @theta.setter
-    def theta(self, value) -> None:
-        self._theta[:] = value
-
     def reset(self, state: VehicleState | None = None, ref: ReferenceSample | None = None) -> None:
-        self._M = np.zeros(1, dtype=FourStepMemory)
-        self._theta = self._M["theta"][0]
-        self._theta[:] = self.initial_theta()
+        self._new_memory(FourStepMemory, self.initial_theta())
 
     def project(self, theta: np.ndarray) -> np.ndarray:
         out = np.empty(THETA_SIZE)

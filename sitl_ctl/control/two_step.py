@@ -66,7 +66,8 @@ import numpy as np
 from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as _att
 from sitl_ctl.control.attitude import desired_attitude_kernel, h_jet, kbar, kbar_dot
-from sitl_ctl.control.common import Derivatives, Inputs, YawMode, derivatives_of, record_dtype, thrust_arg, yaw_mode_of
+from sitl_ctl.control.common import (Derivatives, Inputs, ThetaInMemory, YawMode, derivatives_of, record_dtype,
+                                     thrust_arg, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr
@@ -429,7 +430,7 @@ def _ref_arrays(ref: ReferenceSample):
 
 
 @dataclass
-class TwoStepController:
+class TwoStepController(ThetaInMemory):
     """The Controller protocol (sitl_ctl.contracts) around ``two_step_kernel``.
 
     theta = [delta^ (3), I^ (3)]. ``true_inertia`` (optional, set by a simulator that knows
@@ -466,20 +467,9 @@ class TwoStepController:
         self.last_invalid_reason = ""
         self.reset()
 
-    @property
-    def theta(self) -> np.ndarray:
-        """The estimates the next ``step`` uses: a copy, since ``step`` updates its storage in place."""
-        return self._theta.copy()
-
-    @theta.setter
-    def theta(self, value) -> None:
-        self._theta[:] = value
-
     # -- protocol ----------------------------------------------------------------------
     def reset(self, state: VehicleState | None = None, ref: ReferenceSample | None = None) -> None:
-        self._M = np.zeros(1, dtype=TwoStepMemory)
-        self._theta = self._M["theta"][0]
-        self._theta[:] = self.theta0
+        self._new_memory(TwoStepMemory, self.theta0)
 
     def evaluate(self, t_s: float, state: VehicleState, ref: ReferenceSample, theta: np.ndarray,
                  thrust_n: float | None = None) -> np.ndarray:
