@@ -285,3 +285,31 @@ def test_takeoff_refused_interrupted_flown_and_landed(arducopter_ground):
     assert seq[-3:] == [4, 2, 9], seq  # GUIDED -> ALT_HOLD -> LAND
     # this link's HEARTBEAT may come up to a second after the one fly saw the disarm on
     f.pilot.wait(lambda s: not s["armed"] and s["alt_m"] < 0.5, 3.0, "on the ground, disarmed")
+
+
+GUIDED_NOGPS = 20
+
+
+@pytest.mark.parametrize("altitude", ["hold", "auto"])
+def test_rates_in_guided_nogps_hold_the_altitude_and_hand_back_in_alt_hold(arducopter_hover, altitude):
+    """``rates``: SET_ATTITUDE_TARGET body rates and our own thrust in GUIDED_NOGPS
+    (GUID_OPTIONS 8: thrust, not climb rate). With the pilot's throttle at mid, ``hold`` and
+    ``auto`` must keep the altitude (mid stick through the throttle curve alone climbed
+    ~1.7 m/s); at the end the vehicle is handed back in ALT_HOLD, seen on its heartbeat."""
+    f = arducopter_hover
+    alt0 = _hovering(f)
+    f.pilot.set_param("GUID_OPTIONS", 8)
+    try:
+        d, code, out, t_exit = _fly(f, f"rates-{altitude}", "--output", "rates", "--altitude", altitude,
+                                    "--set-mode", "--engage-now", "--trajectory", "hover", "--duration", "8")
+        print(out)
+        print("rates", altitude, "rmse", d.get("rmse_position_m"), "altitude rmse", d.get("rmse_altitude_m"),
+              "max", d.get("max_altitude_error_m"))
+        assert code == 0 and d["end_reason"] == "duration", out
+        assert d["rmse_position_m"] < 0.5 and d["max_altitude_error_m"] < 1.0
+        s = f.pilot.wait(lambda s: s["mode"] == ALT_HOLD, 3.0, "handed back in ALT_HOLD")
+        assert s["armed"] and abs(s["alt_m"] - alt0) < 1.0, (s, alt0)
+        assert "handed back in ALT_HOLD" in d["end_detail"]
+    finally:
+        f.pilot.set_param("GUID_OPTIONS", 0)
+        f.pilot.set_mode("ALT_HOLD")

@@ -993,10 +993,28 @@ class Session:
                     self.releases_sent += 1
                 if self.end_reason in (EndReason.HEARTBEAT_LOST, EndReason.STALE_STREAM):
                     await self._release_until_heard(rel)
+                if self.cfg.output == OutputMode.RATES.value and self.link.vehicle is not None \
+                        and self.link.vehicle.is_ardupilot:
+                    await self._hand_rates_back()
             if self._servo_restore:  # hand the motors back to the autopilot's mixer
                 await self._set_params(self._servo_restore)
         except Exception as exc:  # a dead link: nothing more can be sent
             self.detail += f" (release interrupted: {type(exc).__name__}: {exc})"
+
+    async def _hand_rates_back(self) -> None:
+        """ArduCopter ``rates``: out of GUIDED_NOGPS into ALT_HOLD, seen on the heartbeat. With
+        the attitude targets stopped GUIDED_NOGPS only levels after GUID_TIMEOUT; ALT_HOLD puts
+        the pilot's sticks back in charge (mid throttle holds), as PX4 gets LOITER."""
+        from sitl_ctl.link.ardupilot import COPTER_MODE_NUMBERS
+        from sitl_ctl.link.ardupilot_flight import set_mode
+
+        if self.link.vehicle.custom_mode != COPTER_MODE_NUMBERS["GUIDED_NOGPS"]:
+            return  # the pilot (or a failsafe) has already chosen another mode: leave it there
+        t0 = time.monotonic()
+        ok = await set_mode(self.link, "ALT_HOLD", timeout_s=3.0)
+        self.preflight["released_to"] = "ALT_HOLD" if ok else None
+        self.detail += (f"; handed back in ALT_HOLD (seen after {time.monotonic() - t0:.2f} s)" if ok
+                        else "; ALT_HOLD not confirmed: GUID_TIMEOUT levels and holds")
 
     async def _release_until_heard(self, rel) -> None:
         """The vehicle went silent, so the release may not have reached it: it sits in a
