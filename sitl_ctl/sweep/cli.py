@@ -138,10 +138,10 @@ def sweep_cmd(study_file, controllers, presets, duration_s, mode, grid, random, 
     \b
       sitl-ctl sweep --controller two-step --controller cascade --grid wind_m_s=0,2.5,5 \\
           --grid inertia_scale=1,2,3 --duration 10 --out sweep-wind
-      sitl-ctl sweep study.toml --jobs 2 --out study-out --json study-out/sweep.json
+      sitl-ctl sweep docs/sweep-wind-inertia.toml --jobs 2 --out study-out   # a study in a checkout
       sitl-ctl sweep --random mass_scale=uniform:0.8,1.2 --random wind_m_s=uniform:0,6 --samples 40 \\
           --controller se3 --duration 5 --out mc
-      sitl-ctl sweep study.toml --scheduler tcp://10.0.0.5:8786 --table runs.csv --no-plot
+      sitl-ctl sweep docs/sweep-monte-carlo.toml --scheduler tcp://10.0.0.5:8786 --table runs.csv --no-plot
       sitl-ctl sweep --list-params
     """
     from sitl_ctl.outpaths import BadInput, Report, check_dir, check_file, jsonable
