@@ -19,20 +19,24 @@ _DRIVEN = range(800, 2201)
 class ForeignOverrideWatch:
     """Watch the channels we override for values we did not send.
 
-    Armed only once the vehicle has shown one of our values on every watched channel (the
-    first reports after engage still carry the pilot's sticks); then ``consecutive``
-    RC_CHANNELS reports in a row with a value that none of our last ``window`` commands
-    held (within ``tol_us``) on some channel mean another party is driving it."""
+    Armed once the vehicle has shown one of our values on every watched channel (the first
+    reports after engage still carry the pilot's sticks), or after ``grace_reports`` reports
+    in any case (a sender already there before us may never let ours show); then ``strikes`` of the last
+    ``reports`` RC_CHANNELS reports with a value that none of our last ``window`` commands
+    held (within ``tol_us``) on some channel mean another party is driving it. A window, not
+    a run: two senders on one channel take turns in the reports, and a single odd report
+    (one that overtook our newest command) is forgiven."""
 
-    def __init__(self, channels: Iterable[int] | None = None, window: int = 25, consecutive: int = 3,
-                 tol_us: int = 1) -> None:
+    def __init__(self, channels: Iterable[int] | None = None, window: int = 25, strikes: int = 3,
+                 reports: int = 5, grace_reports: int = 10, tol_us: int = 1) -> None:
         """``channels``: which to watch; None = those our first command drives."""
         self.channels = None if channels is None else tuple(int(c) for c in channels)
         self.tol_us = int(tol_us)
-        self.consecutive = int(consecutive)
+        self.strikes = int(strikes)
         self._sent: deque[tuple[int, ...]] = deque(maxlen=int(window))
         self._armed = False
-        self._strikes = 0
+        self._grace = int(grace_reports)
+        self._recent: deque[bool] = deque(maxlen=int(reports))  # True: a report with a foreign value
 
     def sent(self, chans_us: Sequence[int]) -> None:
         """Our RC_CHANNELS_OVERRIDE values, channel 1 first."""
@@ -52,13 +56,11 @@ class ForeignOverrideWatch:
         foreign = [(ch, rc_us[ch - 1]) for ch in self.channels
                    if len(rc_us) >= ch and not self._ours(ch, rc_us[ch - 1])]
         if not self._armed:
-            self._armed = not foreign
+            self._grace -= 1
+            self._armed = not foreign or self._grace <= 0
             return None
-        if not foreign:
-            self._strikes = 0
-            return None
-        self._strikes += 1
-        if self._strikes < self.consecutive:
+        self._recent.append(bool(foreign))
+        if not foreign or sum(self._recent) < self.strikes:
             return None
         ch, v = foreign[0]
         mine = sorted({s[ch - 1] for s in self._sent if len(s) >= ch and s[ch - 1] in _DRIVEN})
