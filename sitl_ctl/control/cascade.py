@@ -38,7 +38,7 @@ from typing import Mapping
 import numpy as np
 
 from sitl_ctl._jit import jit
-from sitl_ctl.control.common import Inputs, YawMode, record_dtype, thrust_arg, yaw_mode_of
+from sitl_ctl.control.common import Inputs, YawMode, record_dtype, thrust_arg, unit_q, yaw_mode_of
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qinv, qmul
@@ -359,8 +359,7 @@ def cascade_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_ac
     code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 0)
     S = M.copy()
     if code == VALID:
-        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        Q = np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+        Q = unit_q(q)
         x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
         _cascade(r, x, P0, M[0], dt, S[0])
         if not _finite_record(r, S[0]):  # never emit NaN

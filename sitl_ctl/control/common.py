@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sitl_ctl._jit import JIT_ENABLED
+from sitl_ctl._jit import JIT_ENABLED, jit
 from sitl_ctl.control.registry import Derivatives, YawMode
 from sitl_ctl.params import ParamError
 
@@ -74,6 +74,15 @@ class Inputs(NamedTuple):
     yaw_rate: float
     yaw_acc: float
     thrust_n: float  # NaN: thrust commanded by the law; else the given (pilot's) thrust
+
+
+@jit
+def unit_q(q):
+    """Q / ||Q|| for a kernel whose domain check already bounded ||Q|| (0.5..1.5): a division
+    per component, the arithmetic the four controllers have always used (frames.qnormalize
+    multiplies by 1/||Q|| and guards zero, so its last bits differ)."""
+    qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
 
 
 def record_dtype(fields) -> np.dtype:

@@ -83,7 +83,7 @@ from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as att
 from sitl_ctl.control import nn
 from sitl_ctl.control.common import (Derivatives, Inputs, ThetaInMemory, YawMode, derivatives_of, record_dtype,
-                                     thrust_arg, yaw_mode_of)
+                                     thrust_arg, unit_q, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr, qmul
@@ -468,8 +468,7 @@ def four_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_
     P0, M0 = P[0], M[0]
     code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, THETA_SIZE)
     if code == VALID:
-        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        Q = np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+        Q = unit_q(q)
         th = np.empty(THETA_SIZE)
         for i in range(THETA_SIZE):
             th[i] = min(max(theta[i], P0.lo[i]), P0.hi[i])

@@ -37,7 +37,7 @@ import numpy as np
 
 from sitl_ctl._jit import jit
 from sitl_ctl.control.cascade import baseline_output, rotation_to_q, safe_output_into
-from sitl_ctl.control.common import Inputs, YawMode, record_dtype, thrust_arg, yaw_mode_of
+from sitl_ctl.control.common import Inputs, YawMode, record_dtype, thrust_arg, unit_q, yaw_mode_of
 from sitl_ctl.control.domain import BAD_RESULT, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_bi
@@ -240,8 +240,7 @@ def se3_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, t
     P0 = P[0]
     code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 0)
     if code == VALID:
-        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        Q = np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+        Q = unit_q(q)
         _se3(r, Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n), P0)
         if not _finite_record(r):  # never emit NaN
             code = BAD_RESULT

@@ -67,7 +67,7 @@ from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as _att
 from sitl_ctl.control.attitude import desired_attitude_kernel, h_jet, kbar, kbar_dot
 from sitl_ctl.control.common import (Derivatives, Inputs, ThetaInMemory, YawMode, derivatives_of, record_dtype,
-                                     thrust_arg, yaw_mode_of)
+                                     thrust_arg, unit_q, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr
@@ -381,8 +381,7 @@ def two_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_a
     P0, M0 = P[0], M[0]
     code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 6)
     if code == VALID:
-        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        Q = np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+        Q = unit_q(q)
         x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
         _law(r, x, theta, P0, M0)
         if not _output_finite(r):  # overflow from huge (finite) inputs: never let NaN/inf out
