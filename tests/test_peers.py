@@ -60,12 +60,15 @@ def test_mavproxy_sees_heartbeat_mode_and_position(vehicle, tmp_path):
     changes its mode with its own `mode` command, and forwards everything to our port."""
     listener = open_link("udpin:127.0.0.1:0", source_system=250, heartbeat_hz=0)
     port = listener.local_address[1]
+    console_path = tmp_path / "mavproxy.out"
+    console = console_path.open("w")
     proc = subprocess.Popen(
         [sys.executable, _tool("mavproxy.py"), f"--master={vehicle.url}", f"--out=udpout:127.0.0.1:{port}",
          "--non-interactive", f"--state-basedir={tmp_path}", f"--logfile={tmp_path / 'mavproxy.tlog'}",
          "--default-modules=mode,param,arm,output,misc,cmdlong", "--streamrate=10",
          "--cmd=repeat add 1 mode ALT_HOLD"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True, cwd=tmp_path)
+        stdout=console, stderr=subprocess.STDOUT, text=True, start_new_session=True, cwd=tmp_path,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
     modes, pos = [], None
     try:
         deadline = time.monotonic() + 25.0
@@ -78,11 +81,16 @@ def test_mavproxy_sees_heartbeat_mode_and_position(vehicle, tmp_path):
                 elif m.get_type() == "GLOBAL_POSITION_INT":
                     pos = m
             time.sleep(0.01)
-        # let the parameter download finish before stopping it
-        time.sleep(1.0)
+        # let the parameter download finish before stopping it: MAVProxy prints
+        # "Received N parameters" when it has them all (slow on a loaded machine)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and "Received" not in console_path.read_text():
+            time.sleep(0.2)
     finally:
-        out = _stop(proc)
+        _stop(proc)
+        console.close()
         listener.close()
+    out = console_path.read_text()
     assert modes and modes[0] == 0, f"forwarded heartbeats: {modes}\n{out}"  # STABILIZE at start
     assert 2 in modes, f"MAVProxy's `mode ALT_HOLD` did not reach the vehicle: {modes}\n{out}"
     assert pos is not None, out
