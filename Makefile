@@ -17,6 +17,12 @@ MAVPROXY := MAVProxy>=1.8.70
 
 .PHONY: fly test test-slow test-all install install-test clean
 
+# The suite starts hundreds of Python processes (CLI runs, vehicles, MAVProxy), each
+# importing pymavlink's generated dialects (megabytes of source): without their bytecode
+# cache every start compiles them again. An environment that turns the cache off
+# (PYTHONDONTWRITEBYTECODE, common in containers) doubles the CPU of every start.
+unexport PYTHONDONTWRITEBYTECODE
+
 $(BIN)/python:
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH (or: make PY=python3 ...)"; exit 1; }
 	$(PY) -m venv $(VENV)

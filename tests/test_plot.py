@@ -1,6 +1,8 @@
 """sitl_ctl.plot: the figure set from RunLog arrays, skipping what a log lacks."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -33,17 +35,6 @@ def _full_log(n: int = 150, seed: int = 0) -> RunLog:
             "loop.period_s": 0.01, "loop.jitter_s": 1e-4, "est.gyro_bias_rad_s": np.zeros(3),
         })
     return log
-
-
-def test_full_log_writes_every_figure_as_png(tmp_path):
-    paths = plot_run(_full_log().arrays(), META, tmp_path)
-    names = {p.name for p in paths}
-    assert {"tracking.png", "tracking_error.png", "positions.png", "velocities.png", "accelerations.png",
-            "euler.png", "angular_velocities.png", "commands.png", "adaptive.png", "nn_weights.png",
-            "lyapunov.png", "estimator.png", "loop_timing.png"} <= names
-    for p in paths:
-        assert p.parent == tmp_path
-        assert p.read_bytes()[:8] == PNG_MAGIC and p.stat().st_size > 10_000
 
 
 def test_missing_keys_skip_their_figures(tmp_path):
@@ -93,12 +84,19 @@ def test_title_names_controller_gains_and_trajectory():
     assert "unit" in title and "two-step" in title and "K2=8" in title and "circle" in title
 
 
-def test_cli_plots_a_saved_log(tmp_path):
+def test_cli_plots_a_saved_full_log_as_every_figure(tmp_path):
+    """`sitl-ctl plot` of a saved log with every key: each figure, a real PNG, in --out."""
     path = _full_log(60).save(tmp_path / "run.npz")
     res = CliRunner().invoke(main, ["plot", str(path), "--out", str(tmp_path / "figs")])
     assert res.exit_code == 0, res.output
-    written = res.output.split()
-    assert len(written) >= 10 and all((tmp_path / "figs" / p.split("/")[-1]).exists() for p in written)
+    written = [Path(p) for p in res.output.split()]
+    assert {p.name for p in written} >= {
+        "tracking.png", "tracking_error.png", "positions.png", "velocities.png", "accelerations.png",
+        "euler.png", "angular_velocities.png", "commands.png", "adaptive.png", "nn_weights.png",
+        "lyapunov.png", "estimator.png", "loop_timing.png"}
+    for p in written:
+        p = tmp_path / "figs" / p.name
+        assert p.read_bytes()[:8] == PNG_MAGIC and p.stat().st_size > 10_000
 
 
 def test_cli_bad_inputs_are_clear_errors(tmp_path):
