@@ -118,8 +118,9 @@ class ThetaInMemory:
         self._theta[:] = value
 
     def _new_memory(self, dtype: np.dtype, theta0: np.ndarray) -> None:
-        """A zeroed Memory record of ``dtype`` with θ = ``theta0``."""
+        """A zeroed Memory record of ``dtype`` with θ = ``theta0`` (the first ``theta0.size``
+        entries of the record's ``theta``, which may hold more for an optional extension)."""
         self._M = np.zeros(1, dtype=dtype)
-        self._theta = self._M["theta"][0]
+        self._theta = self._M["theta"][0][:len(theta0)]
         self._theta[:] = theta0
 

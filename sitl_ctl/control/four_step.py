@@ -95,6 +95,7 @@ __all__ = ["FourStepGains", "FourStepController", "build", "four_step_kernel", "
            "four_step_reference", "THETA_SIZE", "FourStepParams", "FourStepMemory", "FourStepOutput"]
 
 THETA_SIZE = nn.N_WEIGHTS + 3  # rho_hat (27) + I_hat (3)
+FORCE_THETA_SIZE = THETA_SIZE + 3  # + d_hat (3), the force-disturbance extension
 
 def _vec3(name: str, v) -> None:
     require(len(v) == 3 and all(math.isfinite(x) for x in v), f"{name} needs 3 finite values, got {v}")
@@ -131,6 +132,16 @@ class FourStepGains:
     # velocity error cannot ask omega_alpha ~ 2 u_t |e2| (see 4step-sampled.toml). Below L it
     # is e2 (the proof's cancellation of q_e^T W e2 holds to O(|e2|^3 / L^2)).
     e2_sat_m_s: float = 0.0
+    # Extension (not in the thesis; docs/force-disturbance.md): an adaptive estimate d_hat of
+    # a constant force disturbance per unit mass (m/s^2, NED) in (4.2), subtracted from mu_d
+    # (4.23), with d_hat' = Proj(-gamma_d e2), |d_hat_i| <= d_max. gamma_d = 0 (the default)
+    # is off: the law is exactly the thesis's and theta keeps its 30 entries.
+    gamma_d: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    d_max: float = 3.0
+
+    @property
+    def force(self) -> bool:
+        return any(x > 0 for x in self.gamma_d)
 
     def __post_init__(self) -> None:
         require(math.isfinite(self.Kp) and self.Kp > 0, f"Kp must be > 0, got {self.Kp}")
@@ -160,6 +171,11 @@ class FourStepGains:
         require(self.rho_hat_max > 0 and abs(self.rho_hat0) <= self.rho_hat_max, "need |rho_hat0| <= rho_hat_max, > 0")
         require(self.deriv_filter_hz > 0, "deriv_filter_hz must be > 0")
         require(math.isfinite(self.e2_sat_m_s) and self.e2_sat_m_s >= 0, "e2_sat_m_s must be >= 0 (0 = off)")
+        _vec3("gamma_d", self.gamma_d)
+        require(all(x >= 0 for x in self.gamma_d), f"gamma_d must be >= 0 (0 = no force estimate), got {self.gamma_d}")
+        require(all(x > 0 for x in self.gamma_d) or not self.force,
+                f"gamma_d must be all zero (off) or all positive, got {self.gamma_d}")
+        require(math.isfinite(self.d_max) and self.d_max > 0, f"d_max must be > 0, got {self.d_max}")
 
 
 # The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
@@ -172,22 +188,24 @@ FourStepParams = record_dtype([
     ("mass", "f8"), ("g", "f8"), ("max_tilt_rad", "f8"),
     ("use_yaw", "?"), ("exact", "?"), ("adapt", "?"),
     ("I_ref", "f8", 3),  # the inertia V5 is reported against (the law never sees it)
-    ("theta0", "f8", THETA_SIZE), ("lo", "f8", THETA_SIZE), ("hi", "f8", THETA_SIZE),
+    # extension: the force estimate (docs/force-disturbance.md); n_theta = 30, or 33 with it
+    ("force", "?"), ("gamma_d", "f8", 3), ("d_max", "f8"), ("n_theta", "i8"),
+    ("theta0", "f8", FORCE_THETA_SIZE), ("lo", "f8", FORCE_THETA_SIZE), ("hi", "f8", FORCE_THETA_SIZE),
 ])
 FourStepMemory = record_dtype([
-    ("theta", "f8", THETA_SIZE),  # [rho_hat (27), I_hat (3)]
+    ("theta", "f8", FORCE_THETA_SIZE),  # [rho_hat (27), I_hat (3)] and, with the extension, d_hat (3)
     # "filtered" derivatives: ext = [mu_d', mu_d'', omega_a'] and the previous tick's mu_d, omega_a
     ("ext", "f8", 9), ("primed", "?"), ("prev_mu_d", "f8", 3), ("prev_wa", "f8", 3),
 ])
 FourStepOutput = record_dtype([
     ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4),  # T, tau (4.78), Q_d
-    ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", THETA_SIZE),  # (4.44), (4.23)
+    ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", FORCE_THETA_SIZE),  # (4.44), (4.23)
     ("e1", "f8", 3), ("e2", "f8", 3), ("q_e", "f8", 4), ("omega_e", "f8", 3),
     ("mu_d_dot", "f8", 3), ("mu_d_ddot", "f8", 3), ("omega_alpha_dot", "f8", 3), ("alpha1_dot", "f8", 3),
     ("omega_d", "f8", 3), ("omega_d_dot", "f8", 3), ("f_hat", "f8", 3), ("mu_d_eff", "f8", 3),
     ("u_t", "f8"), ("u_t_dot", "f8"),
     ("V4", "f8"), ("V5", "f8"), ("V", "f8"),  # (4.46), (4.56)
-    ("theta", "f8", THETA_SIZE), ("rho_hat_norm", "f8", 3),  # the estimates this output used
+    ("theta", "f8", FORCE_THETA_SIZE), ("rho_hat_norm", "f8", 3),  # the estimates this output used
     ("tilt_limited", "f8"), ("fz_guard", "f8"), ("thrust_floor", "f8"),
     ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]
 ])
@@ -206,7 +224,10 @@ def make_params(gains: FourStepGains, vehicle: VehicleParams, max_tilt_rad: floa
     r["mass"], r["g"], r["max_tilt_rad"] = vehicle.mass_kg, vehicle.g_m_s2, max_tilt_rad
     r["use_yaw"], r["exact"], r["adapt"] = use_yaw, exact, adapt
     r["I_ref"] = vehicle.inertia
-    r["theta0"], r["lo"], r["hi"] = theta0, lo, hi
+    r["force"], r["gamma_d"], r["d_max"] = gains.force, gains.gamma_d, gains.d_max
+    n = FORCE_THETA_SIZE if gains.force else THETA_SIZE
+    r["n_theta"] = n
+    r["theta0"][:n], r["lo"][:n], r["hi"][:n] = theta0, lo, hi
     return P
 
 
@@ -263,6 +284,22 @@ def four_step_law(r, x, theta, P, ext):
         e2[i] = k1 * e1[i] + v_d[i] - v[i]
         a1d[i] = k1 * e1d[i] + a_d[i]
         mu_d[i] = Kp * e1[i] + P.K2[i] * e2[i] + a1d[i]
+    # Extension (docs/force-disturbance.md): the force estimate d_hat = theta[30:33] enters
+    # mu_d as -d_hat (F.3), and the model the derivatives are taken along is V' = mu + d_hat.
+    # Its law d_hat' = -gamma_d e2 (F.4), zeroed where it would leave |d_hat_i| <= d_max (F.6).
+    force = P.force
+    dh = np.zeros(3)  # d_hat
+    dhd = np.zeros(3)  # d_hat' (projected)
+    dgain = np.zeros(3)  # d(d_hat')/d(e2), 0 where the projection holds d_hat
+    if force:
+        for i in range(3):
+            dh[i] = theta[THETA_SIZE + i]
+            rate = -P.gamma_d[i] * e2[i]
+            held = (dh[i] >= P.d_max and rate > 0.0) or (dh[i] <= -P.d_max and rate < 0.0)
+            if adapt and not held:
+                dhd[i] = rate
+                dgain[i] = -P.gamma_d[i]
+            mu_d[i] -= dh[i]
     z3 = np.zeros(3)
     commanded = math.isnan(u_given)
     if exact:
@@ -271,6 +308,8 @@ def four_step_law(r, x, theta, P, ext):
         u_t = da.u_t
         mu = _mu_of(q, u_t, g)
         e1dd = a_d - mu
+        if force:
+            e1dd -= dh  # along V' = mu + d_hat
         a1dd = np.empty(3)
         e2d = np.empty(3)
         mu_d_dot = np.empty(3)
@@ -278,17 +317,26 @@ def four_step_law(r, x, theta, P, ext):
             k1 = P.K1[i]
             a1dd[i] = k1 * e1dd[i] + j_d[i]
             e2d[i] = a1d[i] - mu[i]
+            if force:
+                e2d[i] -= dh[i]
             mu_d_dot[i] = Kp * e1d[i] + P.K2[i] * e2d[i] + a1dd[i]
+            if force:
+                mu_d_dot[i] -= dhd[i]
         # pass 2: u_t' from mu_d' (D.4)
         da = att.desired_attitude_kernel(mu_d, mu_d_dot, z3, g, u_given, yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad)
         u_t_dot = da.u_t_dot if commanded else 0.0
         mud = _mu_dot_of(q, w, u_t, u_t_dot)
+        if force:
+            mud += dhd  # V'' = mu' + d_hat'
         mu_d_ddot = np.empty(3)
         for i in range(3):
             k1 = P.K1[i]
             a1ddd = k1 * (j_d[i] - mud[i]) + s_d[i]
             e2dd = a1dd[i] - mud[i]
             mu_d_ddot[i] = Kp * e1dd[i] + P.K2[i] * e2dd + a1ddd
+            if force:
+                mu_d_ddot[i] -= dgain[i] * e2d[i]  # d_hat'' = -gamma_d e2'
+
         # pass 3: Q_d, omega_d, omega_d' (App. C, D)
         da = att.desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate, yaw_acc,
                                          use_yaw, max_tilt_rad)
@@ -303,6 +351,8 @@ def four_step_law(r, x, theta, P, ext):
         e2d = np.empty(3)
         for i in range(3):
             e2d[i] = a1d[i] - mu[i]  # (4.19): e2' = alpha_1' - mu
+            if force:
+                e2d[i] -= dh[i]
     q_d = da.q_d
     w_d = da.omega_d
     w_d_dot = da.omega_d_dot
@@ -376,6 +426,8 @@ def four_step_law(r, x, theta, P, ext):
             if (Ih >= P.I_hat_max[i] and d > 0.0) or (Ih <= P.I_hat_min[i] and d < 0.0):
                 d = 0.0
             theta_dot[27 + i] = d
+            if force:
+                theta_dot[THETA_SIZE + i] = dhd[i]  # (F.4), (F.6)
     # Lyapunov functions: V4 of (4.46) and V5 of (4.56) with rho = 0 and I = I_ref as the
     # stand-ins for the unknown true values (Choice: the true rho is not known).
     V4 = 0.5 * Kp * (e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2])
@@ -417,7 +469,7 @@ def four_step_law(r, x, theta, P, ext):
     r.thrust_floor = 1.0 if da.thrust_floor else 0.0
     r.u_t = u_t
     r.u_t_dot = u_t_dot
-    for i in range(THETA_SIZE):
+    for i in range(P.n_theta):
         r.theta[i] = theta[i]
 
 
@@ -434,7 +486,7 @@ def _output_finite(r):
               and math.isfinite(r.mu_d_eff[i]))
     for i in range(4):
         ok = ok and math.isfinite(r.q_d[i]) and math.isfinite(r.q_e[i])
-    for i in range(THETA_SIZE):
+    for i in range(FORCE_THETA_SIZE):
         ok = ok and math.isfinite(r.theta_dot[i])
     return ok
 
@@ -452,7 +504,7 @@ def _safe_output(r, thrust_n, mass, g, code):
 @jit
 def _clip_theta(theta, P, out):
     """theta into its band [P.lo, P.hi]; a non-finite entry -> theta0 (the projection ``project``)."""
-    for i in range(THETA_SIZE):
+    for i in range(P.n_theta):
         x = theta[i]
         if not math.isfinite(x):
             x = P.theta0[i]
@@ -466,11 +518,11 @@ def four_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_
     o = np.zeros(1, dtype=FourStepOutput)
     r = o[0]
     P0, M0 = P[0], M[0]
-    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, THETA_SIZE)
+    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P0.n_theta)
     if code == VALID:
         Q = unit_q(q)
-        th = np.empty(THETA_SIZE)
-        for i in range(THETA_SIZE):
+        th = np.empty(P0.n_theta)
+        for i in range(P0.n_theta):
             th[i] = min(max(theta[i], P0.lo[i]), P0.hi[i])
         x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
         four_step_law(r, x, th, P0, M0.ext)
@@ -489,8 +541,8 @@ def four_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_
             s += r.theta[9 * i + k] * r.theta[9 * i + k]
         r.rho_hat_norm[i] = math.sqrt(s)
     if dt > 0.0:
-        th = np.empty(THETA_SIZE)
-        for i in range(THETA_SIZE):
+        th = np.empty(P0.n_theta)
+        for i in range(P0.n_theta):
             th[i] = theta[i] + dt * r.theta_dot[i]  # Euler with ZOH, then projection
         _clip_theta(th, P0, M0.theta)
         if not P0.exact:
@@ -620,6 +672,10 @@ class FourStepController(ThetaInMemory):
                 f"initial inertia estimate {self._I0} outside [I_hat_min, I_hat_max]")
         self._lo = np.r_[np.full(27, -gains.rho_hat_max), gains.I_hat_min]
         self._hi = np.r_[np.full(27, gains.rho_hat_max), gains.I_hat_max]
+        if gains.force:  # theta = [rho_hat, I_hat, d_hat], d_hat inside |d_hat_i| <= d_max
+            self._lo = np.r_[self._lo, np.full(3, -gains.d_max)]
+            self._hi = np.r_[self._hi, np.full(3, gains.d_max)]
+        self.n_theta = self._lo.size
         self._max_tilt = math.radians(options.max_tilt_deg)
         self._P = make_params(gains, vehicle, self._max_tilt, self.yaw_mode is YawMode.SETPOINT,
                               self.derivatives is Derivatives.EXACT, bool(options.adapt), self.initial_theta(),
@@ -628,13 +684,14 @@ class FourStepController(ThetaInMemory):
         self.reset()
 
     def initial_theta(self) -> np.ndarray:
-        return np.r_[np.full(27, self.gains.rho_hat0), self._I0]
+        th = np.r_[np.full(27, self.gains.rho_hat0), self._I0]
+        return np.r_[th, np.zeros(3)] if self.gains.force else th  # d_hat from 0
 
     def reset(self, state: VehicleState | None = None, ref: ReferenceSample | None = None) -> None:
         self._new_memory(FourStepMemory, self.initial_theta())
 
     def project(self, theta: np.ndarray) -> np.ndarray:
-        out = np.empty(THETA_SIZE)
+        out = np.empty(self.n_theta)
         _clip_theta(np.asarray(theta, dtype=float), self._P[0], out)
         return out
 
@@ -647,7 +704,7 @@ class FourStepController(ThetaInMemory):
 
     def law(self, t_s, state, ref, theta, thrust_n=None):
         o = self.evaluate(t_s, state, ref, theta, thrust_n)
-        return self._output(t_s, o), o["theta_dot"][0]
+        return self._output(t_s, o), o["theta_dot"][0][:self.n_theta]
 
     def step(self, t_s, state, ref, dt_s, thrust_n=None):
         if not (dt_s > 0 and math.isfinite(dt_s)):
@@ -675,6 +732,8 @@ class FourStepController(ThetaInMemory):
             "tilt_limited": float(r["tilt_limited"]), "fz_guard": float(r["fz_guard"]),
             "thrust_floor": float(r["thrust_floor"]), "invalid_input": 0.0,
         }
+        if self.gains.force:
+            internals["d_hat"] = th[THETA_SIZE:FORCE_THETA_SIZE]
         return ControlOutput(t_s, float(r["thrust_n"]), r["torque_nm"], r["q_d"], r["omega_alpha"],
                              r["mu_d"], internals)
 

@@ -76,7 +76,8 @@ from sitl_ctl.params import ParamError, from_mapping, require
 from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
 
 __all__ = ["TwoStepGains", "TwoStepController", "build", "reference_law", "I_HAT_MIN",
-           "two_step_kernel", "TwoStepParams", "TwoStepMemory", "TwoStepOutput", "lyapunov_kernel"]
+           "two_step_kernel", "TwoStepParams", "TwoStepMemory", "TwoStepOutput", "lyapunov_kernel",
+           "lyapunov_force_term"]
 
 I_HAT_MIN = 1e-6  # kg m^2: floor of I^ applied by ``project`` (the sampled shell)
 
@@ -107,6 +108,16 @@ class TwoStepGains:
     delta_max: float = 2.0
     # "filtered" derivatives: time constant of the first-order filter on d(omega_alpha)/dt.
     deriv_filter_tau_s: float = 0.02
+    # Extension (not in the thesis; docs/force-disturbance.md): an adaptive estimate d^ of a
+    # constant force disturbance per unit mass (m/s^2, NED) in (4.2), subtracted from mu_d
+    # (4.93), with d^' = Proj(-gamma_d Gamma_e2 e2), |d^_i| <= d_max. gamma_d = 0 (the
+    # default) is off: the law is exactly the thesis's and theta keeps its six entries.
+    gamma_d: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    d_max: float = 3.0
+
+    @property
+    def force(self) -> bool:
+        return any(x > 0 for x in self.gamma_d)
 
     def __post_init__(self) -> None:
         for name in ("eps1", "eps2", "eps3", "eps4", "k1"):
@@ -126,6 +137,11 @@ class TwoStepGains:
                 f"inertia_band must be (lo, hi) with 0 < lo < hi, got {self.inertia_band}")
         require(self.delta_max > 0, f"delta_max must be > 0, got {self.delta_max}")
         require(self.deriv_filter_tau_s >= 0, "deriv_filter_tau_s must be >= 0")
+        require(len(self.gamma_d) == 3 and all(math.isfinite(x) and x >= 0 for x in self.gamma_d),
+                f"gamma_d must be three numbers >= 0 (0 = no force estimate), got {self.gamma_d}")
+        require(all(x > 0 for x in self.gamma_d) or not any(x > 0 for x in self.gamma_d),
+                f"gamma_d must be all zero (off) or all positive, got {self.gamma_d}")
+        require(math.isfinite(self.d_max) and self.d_max > 0, f"d_max must be > 0, got {self.d_max}")
 
 
 # The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
@@ -137,19 +153,22 @@ TwoStepParams = record_dtype([
     ("tau_f", "f8"),  # s, filter of the "filtered" omega_alpha'
     ("mass", "f8"), ("g", "f8"), ("max_tilt_rad", "f8"),
     ("use_yaw", "?"), ("exact", "?"), ("adapt", "?"), ("projection", "?"),
-    ("theta0", "f8", 6), ("lo", "f8", 6), ("hi", "f8", 6),  # initial estimates and the band of ``project``
+    # extension: the force estimate d^ (docs/force-disturbance.md); n_theta = 6, or 9 with it
+    ("force", "?"), ("gamma_d", "f8", 3), ("d_max", "f8"), ("n_theta", "i8"),
+    ("theta0", "f8", 9), ("lo", "f8", 9), ("hi", "f8", 9),  # initial estimates and the band of ``project``
 ])
 TwoStepMemory = record_dtype([
-    ("theta", "f8", 6),  # [delta^ (3), I^ (3)]
+    ("theta", "f8", 9),  # [delta^ (3), I^ (3)] and, with the force estimate, d^ (3)
     # "filtered" derivatives: the previous tick's time, omega_alpha and filtered omega_alpha'
     ("filt_valid", "?"), ("filt_t", "f8"), ("filt_wa", "f8", 3), ("filt_wad", "f8", 3),
 ])
 TwoStepOutput = record_dtype([
     ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4),  # T (D.2), tau (4.122), Q_d
-    ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", 6),  # (4.106), (4.93), (4.115), (4.119)
+    ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", 9),  # (4.106), (4.93), (4.115), (4.119), d^'
+
     ("e1", "f8", 3), ("e2", "f8", 3), ("q_e", "f8", 4), ("omega_e", "f8", 3), ("omega_d", "f8", 3),
     ("omega_alpha_dot", "f8", 3), ("mu_d_eff", "f8", 3), ("u_t", "f8"),
-    ("theta", "f8", 6),  # the estimates this output used
+    ("theta", "f8", 9),  # the estimates this output used (the first n_theta)
     ("tilt_limited", "f8"), ("assumption1_guard", "f8"), ("thrust_floor", "f8"),
     ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]
 ])
@@ -166,7 +185,10 @@ def make_params(gains: TwoStepGains, mass: float, g: float, max_tilt_rad: float,
     r["tau_f"] = gains.deriv_filter_tau_s
     r["mass"], r["g"], r["max_tilt_rad"] = mass, g, max_tilt_rad
     r["use_yaw"], r["exact"], r["adapt"], r["projection"] = use_yaw, exact, adapt, gains.projection
-    r["theta0"], r["lo"], r["hi"] = theta0, lo, hi
+    r["force"], r["gamma_d"], r["d_max"] = gains.force, gains.gamma_d, gains.d_max
+    n = 9 if gains.force else 6
+    r["n_theta"] = n
+    r["theta0"][:n], r["lo"][:n], r["hi"][:n] = theta0, lo, hi
     return P
 
 
@@ -179,7 +201,7 @@ def _safe_output(r, mass, g, thrust_given, theta, code):
         r.thrust_n = thrust_given
     else:
         r.thrust_n = mass * g if (math.isfinite(mass) and math.isfinite(g)) else 0.0
-    for i in range(min(theta.shape[0], 6)):
+    for i in range(min(theta.shape[0], 9)):
         if math.isfinite(theta[i]):
             r.theta[i] = theta[i]
     r.invalid_input = 1.0
@@ -196,7 +218,7 @@ def _output_finite(r):
         ok = ok and math.isfinite(r.mu_d_eff[i])
     for i in range(4):
         ok = ok and math.isfinite(r.q_d[i]) and math.isfinite(r.q_e[i])
-    for i in range(6):
+    for i in range(9):
         ok = ok and math.isfinite(r.theta_dot[i])
     return ok
 
@@ -229,12 +251,30 @@ def _law(r, x, theta, P, M):
         e2[i] = vd[i] - x.v[i]  # (4.83)
     z3 = np.zeros(3)
 
+    # Extension (docs/force-disturbance.md): the force estimate d^ = theta[6:9] enters mu_d
+    # as -d^, and the model the derivatives are taken along is V' = mu + d^ (4.2). Its law
+    # d^' = -gamma_d Gamma_e2 e2 (F.4), zeroed where it would leave |d^_i| <= d_max (F.6).
+    force = P.force
+    dh = np.zeros(3)  # d^
+    dhd = np.zeros(3)  # d^' (projected)
+    dgain = np.zeros(3)  # d(d^')/d(e2), 0 where the projection holds d^
+    if force:
+        for i in range(3):
+            dh[i] = theta[6 + i]
+            rate = -P.gamma_d[i] * ge[i] * e2[i]
+            held = (dh[i] >= P.d_max and rate > 0.0) or (dh[i] <= -P.d_max and rate < 0.0)
+            if P.adapt and not held:
+                dhd[i] = rate
+                dgain[i] = -P.gamma_d[i] * ge[i]
+
     # mu_d (4.93): value first (it fixes T, hence mu)
     h1 = h_jet(e1, e2, z3, eps1, eps2)
     h2 = h_jet(e2, z3, z3, eps3, eps4)
     mud = np.empty(3)
     for i in range(3):
         mud[i] = ad[i] + (k1 * eps2 * h1[0, i] + P.k2[i] * h2[0, i]) / ge[i]
+        if force:
+            mud[i] -= dh[i]  # (F.3)
 
     ug = math.nan if commanded else thrust_given / mass
     yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad = x.yaw, x.yaw_rate, x.yaw_acc, P.use_yaw, P.max_tilt_rad
@@ -254,12 +294,16 @@ def _law(r, x, theta, P, M):
     e2d = np.empty(3)
     for i in range(3):
         e2d[i] = ad[i] - mu[i]  # e2' = V_d' - V'
+        if force:
+            e2d[i] -= dh[i]  # along V' = mu + d^
 
     # mu_d' (4.131)
     h2 = h_jet(e2, e2d, z3, eps3, eps4)
     mudd = np.empty(3)
     for i in range(3):
         mudd[i] = jd[i] + (k1 * eps2 * h1[1, i] + P.k2[i] * h2[1, i]) / ge[i]
+        if force:
+            mudd[i] -= dhd[i]
 
     if exact:
         da = desired_attitude_kernel(mud, mudd, z3, g, ug, yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad)
@@ -267,11 +311,16 @@ def _law(r, x, theta, P, M):
         # mu' = -u' b3 - u b3' ; e2'' = V_d'' - mu'
         e2dd = np.array([jd[0] + ud * b1 + u * bd1, jd[1] + ud * b2 + u * bd2,
                          jd[2] + ud * b3 + u * bd3])
+        if force:
+            for i in range(3):
+                e2dd[i] -= dhd[i]  # V'' = mu' + d^'
         h1 = h_jet(e1, e2, e2d, eps1, eps2)
         h2 = h_jet(e2, e2d, e2dd, eps3, eps4)
         muddd = np.empty(3)
         for i in range(3):
             muddd[i] = sd[i] + (k1 * eps2 * h1[2, i] + P.k2[i] * h2[2, i]) / ge[i]  # (4.133)
+            if force:
+                muddd[i] -= dgain[i] * e2d[i]  # d^'' = -gamma_d Gamma_e2 e2'
     else:
         ud = 0.0
         muddd = z3
@@ -337,6 +386,8 @@ def _law(r, x, theta, P, M):
         if P.adapt:
             r.theta_dot[i] = we[i] * cross[i] / P.gamma[i]  # (4.115)
             r.theta_dot[3 + i] = -we[i] * ui / P.lam[i]  # (4.119)
+            if force:
+                r.theta_dot[6 + i] = dhd[i]  # (F.4), (F.6)
         r.e1[i] = e1[i]
         r.e2[i] = e2[i]
         r.omega_alpha[i] = wa[i]
@@ -348,7 +399,7 @@ def _law(r, x, theta, P, M):
     for i in range(4):
         r.q_d[i] = QD[i]
         r.q_e[i] = qe[i]
-    for i in range(6):
+    for i in range(P.n_theta):
         r.theta[i] = theta[i]
     # (D.2); a given (pilot's) thrust passes through, a negative one (impossible) as 0
     r.thrust_n = mass * u if commanded else max(thrust_given, 0.0)
@@ -360,14 +411,15 @@ def _law(r, x, theta, P, M):
 
 @jit
 def project_kernel(theta, P, out):
-    """theta into ``out``: NaN -> theta0; inside [P.lo, P.hi] when ``projection``; I^ >= I_HAT_MIN."""
-    for i in range(6):
+    """theta into ``out``: NaN -> theta0; inside [P.lo, P.hi] when ``projection``; I^ >= I_HAT_MIN;
+    the force estimate d^ (theta[6:9], when on) always inside |d^_i| <= d_max (F.6)."""
+    for i in range(P.n_theta):
         x = theta[i]
         if not math.isfinite(x):
             x = P.theta0[i]
-        if P.projection:
+        if P.projection or i >= 6:
             x = min(max(x, P.lo[i]), P.hi[i])
-        if i >= 3:
+        if 3 <= i < 6:
             x = max(x, I_HAT_MIN)
         out[i] = x
 
@@ -379,7 +431,7 @@ def two_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_a
     o = np.zeros(1, dtype=TwoStepOutput)
     r = o[0]
     P0, M0 = P[0], M[0]
-    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 6)
+    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P0.n_theta)
     if code == VALID:
         Q = unit_q(q)
         x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
@@ -393,8 +445,8 @@ def two_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_a
         return o
     if dt > 0.0 and math.isfinite(dt):
         if P0.adapt:
-            th = np.empty(6)
-            for i in range(6):
+            th = np.empty(P0.n_theta)
+            for i in range(P0.n_theta):
                 th[i] = theta[i] + dt * r.theta_dot[i]  # Euler (ZOH)
             project_kernel(th, P0, M0.theta)
         if not P0.exact:
@@ -420,6 +472,17 @@ def lyapunov_kernel(e1, e2, qe, we, theta, P, true_inertia):
         V += 0.5 * P.gamma[i] * (delta[i] - theta[i]) ** 2  # (4.110)
         V += 0.5 * P.lam[i] * (true_inertia[i] - theta[3 + i]) ** 2 / true_inertia[i]
     V += (qe[0] - 1.0) ** 2
+    return V
+
+
+@jit
+def lyapunov_force_term(theta, P, true_force):
+    """The extension's term of V (F.5): sum_i (d_i - d^_i)^2 / (2 gamma_d_i), d = F / m the
+    true constant force disturbance per unit mass (m/s^2, NED); 0 without the force estimate."""
+    V = 0.0
+    if P.force:
+        for i in range(3):
+            V += 0.5 * (true_force[i] - theta[6 + i]) ** 2 / P.gamma_d[i]
     return V
 
 
@@ -458,6 +521,12 @@ class TwoStepController(ThetaInMemory):
         lo, hi = self.gains.inertia_band
         self._lo = np.concatenate([np.full(3, -self.gains.delta_max), lo * self._nominal_inertia])
         self._hi = np.concatenate([np.full(3, self.gains.delta_max), hi * self._nominal_inertia])
+        if self.gains.force:  # theta = [delta^, I^, d^], d^ from 0 inside |d^_i| <= d_max
+            dm = self.gains.d_max
+            self.theta0 = np.concatenate([self.theta0, np.zeros(3)])
+            self._lo = np.concatenate([self._lo, np.full(3, -dm)])
+            self._hi = np.concatenate([self._hi, np.full(3, dm)])
+        self.n_theta = self.theta0.size
         self._mass = float(self.vehicle.mass_kg)
         self._g = float(self.vehicle.g_m_s2)
         self._tilt = math.radians(o.max_tilt_deg)
@@ -481,11 +550,12 @@ class TwoStepController(ThetaInMemory):
     def law(self, t_s: float, state: VehicleState, ref: ReferenceSample, theta: np.ndarray,
             thrust_n: float | None = None) -> tuple[ControlOutput, np.ndarray]:
         o = self.evaluate(t_s, state, ref, theta, thrust_n)
-        return self._output(t_s, o), o["theta_dot"][0]
+        return self._output(t_s, o), o["theta_dot"][0][:self.n_theta]
 
     def project(self, theta: np.ndarray) -> np.ndarray:
-        """Keep theta inside its band (``projection``); I^ always >= I_HAT_MIN; NaN -> theta0."""
-        out = np.empty(6)
+        """Keep theta inside its band (``projection``); I^ always >= I_HAT_MIN; d^ always inside
+        |d^_i| <= d_max; NaN -> theta0."""
+        out = np.empty(self.n_theta)
         project_kernel(np.asarray(theta, dtype=float), self._P[0], out)
         return out
 
@@ -498,16 +568,19 @@ class TwoStepController(ThetaInMemory):
 
     # -- helpers -----------------------------------------------------------------------
     def lyapunov(self, state: VehicleState, ref: ReferenceSample, theta: np.ndarray,
-                 true_inertia, thrust_n: float | None = None) -> float:
-        """V = V2 + V6 ((4.97), (4.110)) at (state, ref, theta) for the true inertia."""
+                 true_inertia, thrust_n: float | None = None, true_force=(0.0, 0.0, 0.0)) -> float:
+        """V = V2 + V6 ((4.97), (4.110)) at (state, ref, theta) for the true inertia; with the
+        force estimate on, plus (F.5) for the true disturbance ``true_force`` (F/m, m/s^2)."""
         o = self.evaluate(state.t_s, state, ref, theta, thrust_n)
+        th = np.asarray(theta, float)
         return float(lyapunov_kernel(o["e1"][0], o["e2"][0], o["q_e"][0], o["omega_e"][0],
-                                     np.asarray(theta, float), self._P[0], np.asarray(true_inertia, float)))
+                                     th, self._P[0], np.asarray(true_inertia, float))
+                     + lyapunov_force_term(th, self._P[0], np.asarray(true_force, float)))
 
     def _output(self, t_s: float, o: np.ndarray) -> ControlOutput:
         r = o.reshape(())  # 0-d: r[name] is the field itself, a view
         invalid = float(r["invalid_input"])
-        th = r["theta"]
+        th = r["theta"][:self.n_theta]
         internals = {
             "e1": r["e1"],
             "e2": r["e2"],
@@ -524,6 +597,8 @@ class TwoStepController(ThetaInMemory):
             "thrust_floor": float(r["thrust_floor"]),
             "invalid_input": invalid,
         }
+        if self.gains.force:
+            internals["d_hat"] = th[6:9]
         if invalid:
             self.last_invalid_reason = REASONS[int(r["reason"])]
         elif self.true_inertia is not None:
