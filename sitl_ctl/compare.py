@@ -126,10 +126,23 @@ class Case:
     drag_n_s_m: float = 0.1  # the plant's linear drag: without it the wind cannot act, (4.2)
     inertia_scale: float = DEFAULT_INERTIA_SCALE  # used by the inertia condition only
     wind_m_s: float = DEFAULT_WIND_M_S  # used by the wind condition only
+    preset: str | None = None  # gain preset (name or TOML); None: the controller's default
+
+    @property
+    def label(self) -> str:
+        """The table's name for this controller and preset."""
+        return arm_label(self.controller, self.preset)
 
     @property
     def name(self) -> str:
-        return f"{self.controller} / {self.task.value} / {self.condition.value}"
+        return f"{self.label} / {self.task.value} / {self.condition.value}"
+
+
+def arm_label(controller: str, preset: str | None) -> str:
+    return controller if preset is None else f"{controller} [{preset}]"
+
+
+BASELINES: tuple[str, ...] = ("cascade", "se3")  # the non-thesis controllers, at their default presets
 
 
 @dataclass
@@ -177,6 +190,8 @@ def sim_config(case: Case):
         wind_ned_m_s=wind_ned,
         gusts=flight_gusts_for(case.duration_s) if task.gusts else (),
     )
+    if case.preset is not None:
+        kw["preset"] = case.preset
     if inertia_scale != 1.0:
         # the plant's inertia from t = 0; the controller keeps the nominal one (4.4's jump, at 0)
         kw["inertia_change"] = (0.0, *(inertia_scale * i for i in vehicle.inertia_kg_m2))
@@ -229,22 +244,32 @@ def _finite(val: Any) -> float | None:
 
 def run_case(case: Case) -> CaseResult:
     """Simulate one case; a failure is a row with its error, not an exception."""
-    return fly_and_score(lambda: sim_config(case), CaseResult(case.controller, case.task.value,
+    return fly_and_score(lambda: sim_config(case), CaseResult(case.label, case.task.value,
                                                               case.condition.value, case.duration_s))
 
 
 def failed_case(case: Case, exc: BaseException) -> CaseResult:
     """The row of a case whose run never returned (its worker died, or the runner raised)."""
-    return CaseResult(case.controller, case.task.value, case.condition.value, case.duration_s,
+    return CaseResult(case.label, case.task.value, case.condition.value, case.duration_s,
                       diverged=True, error=f"{type(exc).__name__}: {exc}")
 
 
 def cases_for(controllers: Sequence[str], tasks: Sequence[Task], conditions: Sequence[Condition],
               duration_s: float, seed: int, mode: str | None = None, rate_hz: float | None = None,
               drag_n_s_m: float = 0.1, inertia_scale: float = DEFAULT_INERTIA_SCALE,
-              wind_m_s: float = DEFAULT_WIND_M_S) -> list[Case]:
-    return [Case(c, t, k, duration_s, seed, mode, rate_hz, drag_n_s_m, inertia_scale, wind_m_s)
-            for t in tasks for c in controllers for k in conditions]
+              wind_m_s: float = DEFAULT_WIND_M_S, presets: Sequence[str] = ()) -> list[Case]:
+    """Every task x arm x condition; the arms are the controllers at their default presets,
+    then one per preset in ``presets`` (flown by the controller it is for)."""
+    arms = [(c, None) for c in controllers] + [(preset_controller(p), p) for p in presets]
+    return [Case(c, t, k, duration_s, seed, mode, rate_hz, drag_n_s_m, inertia_scale, wind_m_s, p)
+            for t in tasks for c, p in arms for k in conditions]
+
+
+def preset_controller(preset: str) -> str:
+    """The controller a gain preset is for (ParamError for an unknown one)."""
+    from sitl_ctl.control.registry import load_preset
+
+    return load_preset(preset)[0].value
 
 
 def run_cases(cases: Sequence[Case], jobs: int = 1,
@@ -335,6 +360,38 @@ def markdown_table(results: Sequence[CaseResult], controllers: Sequence[str] = C
     return "\n".join(lines)
 
 
+def baseline_ratio_table(results: Sequence[CaseResult], arms: Sequence[str], tasks: Sequence[Task] = tuple(Task),
+                         conditions: Sequence[Condition] = tuple(Condition),
+                         inertia_scale: float = DEFAULT_INERTIA_SCALE, wind_m_s: float = DEFAULT_WIND_M_S,
+                         baselines: Sequence[str] = BASELINES) -> str:
+    """Per (task, condition), each non-baseline arm's RMSE over the best baseline's (cascade,
+    se3; lowest RMSE among those that kept control): below 1 beats both. Empty without a
+    baseline among the results."""
+    index = {(r.task, r.controller, r.condition): r for r in results}
+    others = [a for a in arms if a not in baselines]
+    if not others or not any(b in arms for b in baselines):
+        return ""
+    head = ["task", "controller"] + [condition_label(Condition(k), inertia_scale, wind_m_s) for k in conditions]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 2 + ["---:"] * len(conditions)) + "|"]
+    for t in tasks:
+        t = Task(t)
+        for a in others:
+            row = [TASKS[t].label, a]
+            for k in conditions:
+                k = Condition(k)
+                base = [index[(t.value, b, k.value)] for b in baselines if (t.value, b, k.value) in index]
+                base = [r.rmse_position_m for r in base if r.rmse_position_m is not None and not lost_control(r)]
+                r = index.get((t.value, a, k.value))
+                if r is None or not base:
+                    row.append("—")
+                elif lost_control(r) or r.rmse_position_m is None:
+                    row.append("lost")
+                else:
+                    row.append(f"{r.rmse_position_m / min(base):.2f}")
+            lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------------------
 # The command
 # ---------------------------------------------------------------------------------------
@@ -360,6 +417,9 @@ def _progress(done: int, total: int, case: Case, r: CaseResult) -> None:
 @click.option("--inline", is_flag=True, help="Run in this process, one run after another, without Dask.")
 @click.option("--controller", "controllers", type=click.Choice(CONTROLLERS), multiple=True,
               help="Only these controllers (repeatable; default all four).")
+@click.option("--preset", "presets", multiple=True, metavar="NAME|FILE.toml",
+              help="Also fly this gain preset with the controller it is for (repeatable), e.g. "
+                   "4step-sampled+force, 2step-sampled+force.")
 @click.option("--task", "tasks", type=click.Choice([t.value for t in Task]), multiple=True,
               help="Only these tasks (repeatable; default all three).")
 @click.option("--condition", "conditions", type=click.Choice([c.value for c in Condition]), multiple=True,
@@ -379,7 +439,7 @@ def _progress(done: int, total: int, case: Case, r: CaseResult) -> None:
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
               help="Also write every run's numbers as JSON to this file ('-': stdout, the table then to stderr).")
 def compare_cmd(duration_s: float, jobs: int, scheduler: str | None, inline: bool, controllers: tuple[str, ...],
-                tasks: tuple[str, ...],
+                presets: tuple[str, ...], tasks: tuple[str, ...],
                 conditions: tuple[str, ...], mode: str | None, rate_hz: float | None, drag_n_s_m: float,
                 inertia_scale: float, wind_m_s: float, seed: int, json_path: str | None) -> None:
     """Compare the four controllers on the same flights: a Markdown table of position RMSE and max tilt.
@@ -405,7 +465,14 @@ def compare_cmd(duration_s: float, jobs: int, scheduler: str | None, inline: boo
     ctrls = list(controllers) or list(CONTROLLERS)
     tks = [Task(t) for t in tasks] or list(Task)
     conds = [Condition(c) for c in conditions] or list(Condition)
-    cases = cases_for(ctrls, tks, conds, duration_s, seed, mode, rate_hz, drag_n_s_m, inertia_scale, wind_m_s)
+    from sitl_ctl.params import ParamError
+
+    try:
+        arms = list(ctrls) + [arm_label(preset_controller(p), p) for p in presets]
+    except ParamError as exc:
+        raise click.BadParameter(str(exc), param_hint="--preset") from None
+    cases = cases_for(ctrls, tks, conds, duration_s, seed, mode, rate_hz, drag_n_s_m, inertia_scale, wind_m_s,
+                      presets)
     from sitl_ctl.cluster import ClusterUnreachable, require_dask, where
 
     if scheduler and inline:
@@ -419,7 +486,11 @@ def compare_cmd(duration_s: float, jobs: int, scheduler: str | None, inline: boo
     except ClusterUnreachable as exc:
         raise click.ClickException(str(exc)) from None
     wall = time.perf_counter() - t0
-    table = markdown_table(results, ctrls, tks, conds, inertia_scale, wind_m_s)
+    table = markdown_table(results, arms, tks, conds, inertia_scale, wind_m_s)
+    ratios = baseline_ratio_table(results, arms, tks, conds, inertia_scale, wind_m_s)
+    if ratios:
+        table += ("\n\nPosition RMSE over the best baseline's (" + ", ".join(BASELINES)
+                  + "; below 1 beats both):\n\n" + ratios)
     out = Report(json_path)
     out.echo(table)
     errors = [r for r in results if r.error]

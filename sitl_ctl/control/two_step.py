@@ -114,6 +114,9 @@ class TwoStepGains:
     # default) is off: the law is exactly the thesis's and theta keeps its six entries.
     gamma_d: tuple[float, float, float] = (0.0, 0.0, 0.0)
     d_max: float = 3.0
+    # With the force estimate on: e2 enters omega_alpha (4.106) and the law of d^ as
+    # e2 + kappa_d h(e1, eps1, eps2), the cross term that lets d^ converge to d (F.8).
+    kappa_d: float = 0.0
 
     @property
     def force(self) -> bool:
@@ -142,6 +145,7 @@ class TwoStepGains:
         require(all(x > 0 for x in self.gamma_d) or not any(x > 0 for x in self.gamma_d),
                 f"gamma_d must be all zero (off) or all positive, got {self.gamma_d}")
         require(math.isfinite(self.d_max) and self.d_max > 0, f"d_max must be > 0, got {self.d_max}")
+        require(math.isfinite(self.kappa_d) and self.kappa_d >= 0, f"kappa_d must be >= 0, got {self.kappa_d}")
 
 
 # The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
@@ -154,7 +158,7 @@ TwoStepParams = record_dtype([
     ("mass", "f8"), ("g", "f8"), ("max_tilt_rad", "f8"),
     ("use_yaw", "?"), ("exact", "?"), ("adapt", "?"), ("projection", "?"),
     # extension: the force estimate d^ (docs/force-disturbance.md); n_theta = 6, or 9 with it
-    ("force", "?"), ("gamma_d", "f8", 3), ("d_max", "f8"), ("n_theta", "i8"),
+    ("force", "?"), ("gamma_d", "f8", 3), ("d_max", "f8"), ("kappa_d", "f8"), ("n_theta", "i8"),
     ("theta0", "f8", 9), ("lo", "f8", 9), ("hi", "f8", 9),  # initial estimates and the band of ``project``
 ])
 TwoStepMemory = record_dtype([
@@ -185,7 +189,7 @@ def make_params(gains: TwoStepGains, mass: float, g: float, max_tilt_rad: float,
     r["tau_f"] = gains.deriv_filter_tau_s
     r["mass"], r["g"], r["max_tilt_rad"] = mass, g, max_tilt_rad
     r["use_yaw"], r["exact"], r["adapt"], r["projection"] = use_yaw, exact, adapt, gains.projection
-    r["force"], r["gamma_d"], r["d_max"] = gains.force, gains.gamma_d, gains.d_max
+    r["force"], r["gamma_d"], r["d_max"], r["kappa_d"] = gains.force, gains.gamma_d, gains.d_max, gains.kappa_d
     n = 9 if gains.force else 6
     r["n_theta"] = n
     r["theta0"][:n], r["lo"][:n], r["hi"][:n] = theta0, lo, hi
@@ -251,25 +255,27 @@ def _law(r, x, theta, P, M):
         e2[i] = vd[i] - x.v[i]  # (4.83)
     z3 = np.zeros(3)
 
+    # mu_d (4.93): value first (it fixes T, hence mu)
+    h1 = h_jet(e1, e2, z3, eps1, eps2)
+    h2 = h_jet(e2, z3, z3, eps3, eps4)
+
     # Extension (docs/force-disturbance.md): the force estimate d^ = theta[6:9] enters mu_d
-    # as -d^, and the model the derivatives are taken along is V' = mu + d^ (4.2). Its law
-    # d^' = -gamma_d Gamma_e2 e2 (F.4), zeroed where it would leave |d^_i| <= d_max (F.6).
+    # as -d^ (F.3), and the model the derivatives are taken along is V' = mu + d^. With it
+    # e2 couples into omega_alpha and d^ as e2_bar = e2 + kappa_d h(e1, eps1, eps2) (F.8);
+    # d^' = -gamma_d Gamma_e2 e2_bar (F.9), zeroed where it would leave |d^_i| <= d_max (F.6).
     force = P.force
     dh = np.zeros(3)  # d^
     dhd = np.zeros(3)  # d^' (projected)
-    dgain = np.zeros(3)  # d(d^')/d(e2), 0 where the projection holds d^
+    dgain = np.zeros(3)  # d(d^')/d(e2_bar), 0 where the projection holds d^
+    kd = P.kappa_d if force else 0.0
     if force:
         for i in range(3):
             dh[i] = theta[6 + i]
-            rate = -P.gamma_d[i] * ge[i] * e2[i]
+            rate = -P.gamma_d[i] * ge[i] * (e2[i] + kd * h1[0, i])
             held = (dh[i] >= P.d_max and rate > 0.0) or (dh[i] <= -P.d_max and rate < 0.0)
             if P.adapt and not held:
                 dhd[i] = rate
                 dgain[i] = -P.gamma_d[i] * ge[i]
-
-    # mu_d (4.93): value first (it fixes T, hence mu)
-    h1 = h_jet(e1, e2, z3, eps1, eps2)
-    h2 = h_jet(e2, z3, z3, eps3, eps4)
     mud = np.empty(3)
     for i in range(3):
         mud[i] = ad[i] + (k1 * eps2 * h1[0, i] + P.k2[i] * h2[0, i]) / ge[i]
@@ -320,7 +326,7 @@ def _law(r, x, theta, P, M):
         for i in range(3):
             muddd[i] = sd[i] + (k1 * eps2 * h1[2, i] + P.k2[i] * h2[2, i]) / ge[i]  # (4.133)
             if force:
-                muddd[i] -= dgain[i] * e2d[i]  # d^'' = -gamma_d Gamma_e2 e2'
+                muddd[i] -= dgain[i] * (e2d[i] + kd * h1[1, i])  # d^'' = -gamma_d Gamma_e2 e2_bar'
     else:
         ud = 0.0
         muddd = z3
@@ -344,6 +350,11 @@ def _law(r, x, theta, P, M):
     # W = (2 u_t k-bar)^T (A.22); omega_alpha (4.106): -W Gamma^T e2 = -2 u_t k-bar^T (Gamma e2)
     K = kbar(Q, qe)
     ge2 = np.array([ge[0] * e2[0], ge[1] * e2[1], ge[2] * e2[2]])
+    e2bd = e2d.copy()  # e2' (e2_bar' with the extension)
+    if force:  # Gamma_e2 e2_bar (F.8) and e2_bar'
+        for i in range(3):
+            ge2[i] = ge[i] * (e2[i] + kd * h1[0, i])
+            e2bd[i] += kd * h1[1, i]
     wa = np.empty(3)
     for i in range(3):
         wa[i] = (-2.0 * u * (K[0, i] * ge2[0] + K[1, i] * ge2[1] + K[2, i] * ge2[2])
@@ -357,8 +368,8 @@ def _law(r, x, theta, P, M):
             wad[i] = (-2.0 * (ud * K[0, i] + u * Kd[0, i]) * ge2[0]
                       - 2.0 * (ud * K[1, i] + u * Kd[1, i]) * ge2[1]
                       - 2.0 * (ud * K[2, i] + u * Kd[2, i]) * ge2[2]
-                      - 2.0 * u * (K[0, i] * ge[0] * e2d[0] + K[1, i] * ge[1] * e2d[1]
-                                   + K[2, i] * ge[2] * e2d[2])
+                      - 2.0 * u * (K[0, i] * ge[0] * e2bd[0] + K[1, i] * ge[1] * e2bd[1]
+                                   + K[2, i] * ge[2] * e2bd[2])
                       - P.kq[i] * qed[1 + i] + da.omega_d_dot[i])
     else:
         # backward difference of omega_alpha between ticks, first-order filtered
