@@ -44,8 +44,9 @@ def _ref_into(t, R, w, z, out):
 
 
 @jit
-def _stage(t, z, inertia, P, R, w, zz, mem, refbuf, zd):
-    """d/dt [x, theta] with the law evaluated here; returns the kernel's output (1,)."""
+def _stage(t, z, inertia, force, P, R, w, zz, mem, refbuf, zd):
+    """d/dt [x, theta] with the law evaluated here; returns the kernel's output (1,).
+    ``force``: a constant force disturbance per unit mass (m/s^2, NED) on the plant."""
     _ref_into(t, R, w, zz, refbuf)
     x = z[:13]
     th = z[13:]
@@ -60,9 +61,9 @@ def _stage(t, z, inertia, P, R, w, zz, mem, refbuf, zd):
     b3 = 1 - 2 * (q1 * q1 + q2 * q2)
     ix, iy, iz = inertia[0], inertia[1], inertia[2]
     zd[0], zd[1], zd[2] = x[3], x[4], x[5]  # (4.1)
-    zd[3] = -thrust / M * b1  # (4.2)
-    zd[4] = -thrust / M * b2
-    zd[5] = G - thrust / M * b3
+    zd[3] = -thrust / M * b1 + force[0]  # (4.2), plus F / m
+    zd[4] = -thrust / M * b2 + force[1]
+    zd[5] = G - thrust / M * b3 + force[2]
     zd[6] = -0.5 * (q1 * w1 + q2 * w2 + q3 * w3)  # (4.3)
     zd[7] = 0.5 * (q0 * w1 + q2 * w3 - q3 * w2)
     zd[8] = 0.5 * (q0 * w2 + q3 * w1 - q1 * w3)
@@ -70,33 +71,38 @@ def _stage(t, z, inertia, P, R, w, zz, mem, refbuf, zd):
     zd[10] = ((iy - iz) * w2 * w3 + o.torque_nm[0]) / ix  # (4.4)
     zd[11] = ((iz - ix) * w1 * w3 + o.torque_nm[1]) / iy
     zd[12] = ((ix - iy) * w1 * w2 + o.torque_nm[2]) / iz
-    for i in range(6):
+    for i in range(z.size - 13):
         zd[13 + i] = o.theta_dot[i]
     return out
 
 
 @jit
-def _run(x0, theta0, inertia, dt, n, P, R, w, zz, law_sign):
+def _run(x0, theta0, inertia, force, dt, n, P, R, w, zz, law_sign):
     mem = np.zeros(1, dtype=ts.TwoStepMemory)
     refbuf = np.zeros((5, 3))
     z = np.concatenate((x0, theta0))
-    k1, k2, k3, k4 = np.empty(19), np.empty(19), np.empty(19), np.empty(19)
+    nz = z.size
+    k1, k2, k3, k4 = np.empty(nz), np.empty(nz), np.empty(nz), np.empty(nz)
     Vs = np.empty(n + 1)
     ihat = np.empty((n + 1, 3))
+    dhat = np.zeros((n + 1, 3))
     flags = 0.0
     t = 0.0
     for k in range(n + 1):
-        out = _stage(t, z, inertia, P, R, w, zz, mem, refbuf, k1)
+        out = _stage(t, z, inertia, force, P, R, w, zz, mem, refbuf, k1)
         # fields read as out[0].x: a record does not keep its array alive
         flags = max(flags, out[0].tilt_limited, out[0].assumption1_guard, out[0].invalid_input)
-        Vs[k] = ts.lyapunov_kernel(out[0].e1, out[0].e2, out[0].q_e, out[0].omega_e, z[13:], P[0], inertia)
+        Vs[k] = (ts.lyapunov_kernel(out[0].e1, out[0].e2, out[0].q_e, out[0].omega_e, z[13:], P[0], inertia)
+                 + ts.lyapunov_force_term(z[13:], P[0], force))
         ihat[k] = z[16:19]
+        if nz > 19:
+            dhat[k] = z[19:22]
         if k == n:
             break
-        _stage(t + dt / 2, z + dt / 2 * k1, inertia, P, R, w, zz, mem, refbuf, k2)
-        _stage(t + dt / 2, z + dt / 2 * k2, inertia, P, R, w, zz, mem, refbuf, k3)
-        _stage(t + dt, z + dt * k3, inertia, P, R, w, zz, mem, refbuf, k4)
-        for i in range(6):  # law_sign = 1: the thesis's laws; a mutation otherwise
+        _stage(t + dt / 2, z + dt / 2 * k1, inertia, force, P, R, w, zz, mem, refbuf, k2)
+        _stage(t + dt / 2, z + dt / 2 * k2, inertia, force, P, R, w, zz, mem, refbuf, k3)
+        _stage(t + dt, z + dt * k3, inertia, force, P, R, w, zz, mem, refbuf, k4)
+        for i in range(law_sign.size):  # law_sign = 1: the thesis's laws; a mutation otherwise
             k1[13 + i] *= law_sign[i]
             k2[13 + i] *= law_sign[i]
             k3[13 + i] *= law_sign[i]
@@ -106,16 +112,25 @@ def _run(x0, theta0, inertia, dt, n, P, R, w, zz, law_sign):
         for i in range(6, 10):
             z[i] /= qn
         t += dt
-    return Vs, ihat, flags
+    return Vs, ihat, flags, dhat
+
+
+def run_with_force(ctrl, x0, theta0, inertia, force, dt, n, ref=circle_ref, law_sign=None):
+    """RK4 on z = [x, theta] with the law at every stage, the plant pushed by the constant
+    ``force`` (F / m, m/s^2); V (with the extension's term), I^, flags and d^ at each step."""
+    R, w = (0.0, 1.0) if ref is hover_ref else (0.5, 1.0)
+    P = ctrl._P.copy()  # the thesis form: thrust commanded, q_d3 = 0, exact derivatives, adapting
+    P["use_yaw"], P["exact"], P["adapt"] = False, True, True
+    theta0 = np.asarray(theta0, float)
+    signs = np.ones(theta0.size) if law_sign is None else np.asarray(law_sign, float)
+    return _run(np.asarray(x0, float), theta0, np.asarray(inertia, float), np.asarray(force, float),
+                dt, n, P, R, w, -1.0, signs)
 
 
 def run(ctrl, x0, theta0, inertia, dt, n, ref=circle_ref, law_sign=(1.0,) * 6):
     """RK4 on z = [x, theta] with the law at every stage; V and I^ at each step, flags."""
-    R, w = (0.0, 1.0) if ref is hover_ref else (0.5, 1.0)
-    P = ctrl._P.copy()  # the thesis form: thrust commanded, q_d3 = 0, exact derivatives, adapting
-    P["use_yaw"], P["exact"], P["adapt"] = False, True, True
-    return _run(np.asarray(x0, float), np.asarray(theta0, float), np.asarray(inertia, float),
-                dt, n, P, R, w, -1.0, np.asarray(law_sign, float))
+    Vs, ihat, flags, _ = run_with_force(ctrl, x0, theta0, inertia, np.zeros(3), dt, n, ref, law_sign)
+    return Vs, ihat, flags
 
 
 def initial(rng, perr, ref=circle_ref, att_err=0.01):

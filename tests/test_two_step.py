@@ -75,15 +75,26 @@ def test_registry_default_is_the_sampled_preset():
 # ------------------------------------------------------------------------------ the law
 
 
-def test_fast_path_equals_numpy_reference():
-    """The jit kernel against the thesis's matrix forms with omega_alpha' by complex step."""
+FORCE_ON = {"gamma_d": [3.0, 2.0, 4.0], "kappa_d": 0.7}  # the force extension, off its defaults
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_fast_path_equals_numpy_reference(force):
+    """The jit kernel against the thesis's matrix forms with omega_alpha' by complex step;
+    with the force extension (docs/force-disturbance.md) too, d^ inside its band."""
     rng = np.random.default_rng(0)
-    for preset in ("thesis-2step-sim", "thesis-2step-flight", "2step-sampled"):
-        c = _ctrl(preset, max_tilt_deg=89.0)
+    for preset in ("thesis-2step-sim", "thesis-2step-flight", "2step-sampled", "2step-sampled+force"):
+        if preset.endswith("+force") and not force:
+            continue
+        over = FORCE_ON if force and not preset.endswith("+force") else {}
+        c = build_controller("two-step", VEH, preset, ControllerOptions(max_tilt_deg=89.0), overrides=over)
+        assert c.n_theta == (9 if force else 6)
         n = 0
         for _ in range(30):
             stt, ref = _rand_state(rng), _rand_ref(rng)
-            th = c.theta0 * (1 + 0.3 * rng.uniform(-1, 1, size=6))
+            th = c.theta0 * (1 + 0.3 * rng.uniform(-1, 1, size=c.n_theta))
+            if force:
+                th[6:9] = rng.uniform(-0.5, 0.5, size=3) * c.gains.d_max  # inside: no projection
             out, thd = c.law(0.0, stt, ref, th)
             if out.internals["tilt_limited"] or out.internals["assumption1_guard"]:
                 continue  # the reference is the thesis form without limits

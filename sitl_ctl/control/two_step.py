@@ -676,51 +676,72 @@ def _qe_ref(qd, q):
                      d0 * q3 - q0 * d3 - d1 * q2 + d2 * q1])
 
 
-def _omega_alpha_ref(gains, m, g, pd, vd, ad, jd, p, v, q):
-    """omega_alpha of (4.106) as a function of (t via the reference, P, V, Q); complex-safe."""
+def _omega_alpha_ref(gains, m, g, pd, vd, ad, jd, p, v, q, d_hat, flow_force):
+    """omega_alpha of (4.106) as a function of (t via the reference, P, V, Q, d^); complex-safe.
+
+    With the force estimate (gains.force): mu_d of (F.3), e2_bar of (F.8), d^' of (F.9)
+    (unprojected), and the model's V' = mu + ``flow_force`` in mu_d' ((4.131): d^ for the
+    law as implemented, the true F / m for the flow the proof differentiates along).
+    """
     e3 = np.array([0.0, 0.0, 1.0])
     Ge = np.diag(gains.gamma_e2)
     K2 = np.diag(gains.k2)
     e1, e2 = pd - p, vd - v  # (4.9), (4.83)
-    mu_d = ad + np.linalg.solve(Ge, gains.k1 * gains.eps2 * _h_ref(e1, gains.eps1, gains.eps2)
+    h1 = _h_ref(e1, gains.eps1, gains.eps2)
+    mu_d = ad + np.linalg.solve(Ge, gains.k1 * gains.eps2 * h1
                                 + K2 @ _h_ref(e2, gains.eps3, gains.eps4))  # (4.93)
+    e2_bar, d_hat_dot = e2, np.zeros(3)
+    if gains.force:
+        mu_d = mu_d - d_hat  # (F.3)
+        e2_bar = e2 + gains.kappa_d * h1  # (F.8)
+        d_hat_dot = -np.array(gains.gamma_d) * (Ge @ e2_bar)  # (F.9)
     u_t = np.sqrt((mu_d - g * e3) @ (mu_d - g * e3))  # (D.3), no conjugate: analytic
     mu = g * e3 - u_t * _R_ref(q).T @ e3  # (4.2) with T = m u_t (D.2)
-    e2_dot = ad - mu
+    e2_dot = ad - mu - flow_force
     mu_d_dot = jd + np.linalg.solve(Ge, gains.k1 * gains.eps2 * _dh_ref(e1, gains.eps1, gains.eps2) @ e2
-                                    + K2 @ _dh_ref(e2, gains.eps3, gains.eps4) @ e2_dot)  # (4.131)
+                                    + K2 @ _dh_ref(e2, gains.eps3, gains.eps4) @ e2_dot) - d_hat_dot  # (4.131)
     q_d = _att.q_d_thesis(mu_d, g)  # (C.5)
     omega_d = _att.M_matrix(mu_d, g) @ mu_d_dot  # (4.102), (D.14)
     qe = _qe_ref(q_d, q)  # (4.7)
     W = (2.0 * u_t * _kbar_ref(q, qe)).T  # (A.22)
-    omega_alpha = -W @ Ge.T @ e2 - np.diag(gains.kq) @ qe[1:] + omega_d  # (4.106)
-    return omega_alpha, dict(e1=e1, e2=e2, mu_d=mu_d, u_t=u_t, q_d=q_d, q_e=qe, omega_d=omega_d, W=W)
+    omega_alpha = -W @ Ge.T @ e2_bar - np.diag(gains.kq) @ qe[1:] + omega_d  # (4.106)
+    return omega_alpha, dict(e1=e1, e2=e2, mu_d=mu_d, u_t=u_t, q_d=q_d, q_e=qe, omega_d=omega_d, W=W,
+                             d_hat_dot=d_hat_dot)
 
 
 def reference_law(gains: TwoStepGains, mass: float, g: float, state: VehicleState,
-                  ref: ReferenceSample, theta: np.ndarray) -> dict:
+                  ref: ReferenceSample, theta: np.ndarray, true_force=None) -> dict:
     """The two-step law (thesis form: thrust commanded, q_d3 = 0, no limits) in numpy.
 
     omega_alpha' is the derivative of omega_alpha along (1, V, mu, 1/2 Q ⊙ [0, omega]) by
     complex-step differentiation (exact to rounding): each argument x goes to x + i h x'.
+    With the force estimate (theta[6:9] = d^, unprojected) the flow is V' = mu + d^ (the law
+    as implemented); ``true_force`` (F / m) differentiates along V' = mu + F / m instead, the
+    derivatives the proof of docs/force-disturbance.md assumes (an oracle: d is unknown).
     """
     p, v, q, w = state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s
     pd, vd, ad, jd, sd = _ref_arrays(ref)
-    wa, parts = _omega_alpha_ref(gains, mass, g, pd, vd, ad, jd, p, v, q)
+    d_hat = np.asarray(theta[6:9], float) if gains.force else np.zeros(3)
+    flow = d_hat if true_force is None else np.asarray(true_force, float)
+    wa, parts = _omega_alpha_ref(gains, mass, g, pd, vd, ad, jd, p, v, q, d_hat, flow)
     mu = np.array([0.0, 0.0, g]) - parts["u_t"] * _R_ref(q).T @ np.array([0.0, 0.0, 1.0])
     q_dot = 0.5 * np.array([-q[1:] @ w, *(q[0] * w + np.cross(q[1:], w))])  # (4.3)
     hc = 1e-30
+    d_hat_c = d_hat + 1j * hc * parts["d_hat_dot"]
     wa_c, _ = _omega_alpha_ref(gains, mass, g, pd + 1j * hc * vd, vd + 1j * hc * ad, ad + 1j * hc * jd,
-                               jd + 1j * hc * sd, p + 1j * hc * v, v + 1j * hc * mu, q + 1j * hc * q_dot)
+                               jd + 1j * hc * sd, p + 1j * hc * v, v + 1j * hc * (mu + flow), q + 1j * hc * q_dot,
+                               d_hat_c, d_hat_c if true_force is None else flow)
     wa_dot = np.imag(wa_c) / hc
     we = w - wa  # (4.95)
     cross = np.array([w[1] * w[2], w[0] * w[2], w[0] * w[1]])
     half = 0.5 if gains.half_omega_e else 0.0
-    ih, dh = theta[3:], theta[:3]
+    ih, dh = theta[3:6], theta[:3]
     qe = parts["q_e"]
     tau = ih * (-np.array(gains.ku) * we - half * we - qe[1:] + wa_dot - dh * cross)  # (4.122)
     u = tau / ih  # (4.113)
     theta_dot = np.concatenate([we * cross / np.array(gains.gamma),  # (4.115)
                                 -we * u / np.array(gains.lam)])  # (4.119)
+    if gains.force:
+        theta_dot = np.concatenate([theta_dot, parts["d_hat_dot"]])  # (F.9)
     return dict(parts, omega_alpha=wa, omega_alpha_dot=wa_dot, omega_e=we, tau=tau,
                 theta_dot=theta_dot, thrust_n=mass * parts["u_t"])
