@@ -93,7 +93,7 @@ def _run(x0, theta0, inertia, force, dt, n, P, R, w, zz, law_sign):
         # fields read as out[0].x: a record does not keep its array alive
         flags = max(flags, out[0].tilt_limited, out[0].assumption1_guard, out[0].invalid_input)
         Vs[k] = (ts.lyapunov_kernel(out[0].e1, out[0].e2, out[0].q_e, out[0].omega_e, z[13:], P[0], inertia)
-                 + ts.lyapunov_force_term(z[13:], P[0], force))
+                 + ts.lyapunov_force_term(out[0].e1, out[0].e2, z[13:], P[0], force))
         ihat[k] = z[16:19]
         if nz > 19:
             dhat[k] = z[19:22]
@@ -211,3 +211,124 @@ def test_I_hat_becomes_a_gain_with_the_published_sim_gains():
     _, ihat, _ = run(ctrl, x0, ctrl.theta0, inertia, 2e-5, 15000, hover_ref)
     ratio = ihat[-1] / inertia
     assert np.all(ratio[:2] > 10.0)
+
+
+# ---------------------------------------------------------------------------------------
+# The force-disturbance extension (docs/force-disturbance.md): V_F = V2 + V6 + (F.10)
+# ---------------------------------------------------------------------------------------
+
+FORCE = np.array([0.6, -0.4, 0.2])  # F / m, m/s^2 NED: about 0.3 N on the QAV250, unknown to the law
+
+
+def _force_ctrl(**over):
+    return build_controller("two-step", VEH, "2step-sampled+force", ControllerOptions(max_tilt_deg=89.0),
+                            overrides=over)
+
+
+def test_force_preset_is_2step_sampled_plus_the_extension():
+    """The new preset changes nothing of 2step-sampled but adds the extension's keys."""
+    from sitl_ctl.control.registry import load_preset
+
+    _, base, _ = load_preset("2step-sampled")
+    _, force, desc = load_preset("2step-sampled+force")
+    assert {k: v for k, v in force.items() if k in base} == base
+    assert set(force) - set(base) == {"gamma_d", "kappa_d", "d_max"} and "extension" in desc
+    assert not build_controller("two-step", VEH, "2step-sampled").gains.force
+    assert build_controller("two-step", VEH, "2step-sampled").n_theta == 6
+
+
+@pytest.mark.parametrize("ref", [hover_ref, circle_ref])
+def test_force_estimate_converges_and_removes_the_offset(ref):
+    """Continuous time, the law as implemented (derivatives along V' = mu + d^): from a 0.3 m
+    error under a constant force, d^ -> d and e1 -> 0; V_F ends far below its start.
+
+    V_F is not exactly non-increasing here: the law's derivative chain uses d^ for the unknown
+    d, which leaves the term d~^T rho of (F.12) in V_F'. Measured: the largest one-step rise is
+    2e-4 V_F(0) (hover) and 4e-5 V_F(0) (circle), all in the first seconds while d~ is large;
+    the bound below is 10x that."""
+    rng = np.random.default_rng(0)
+    ctrl = _force_ctrl()
+    inertia = VEH.inertia * (1 + rng.uniform(-0.3, 0.3, size=3))
+    x0 = initial(rng, 0.3, ref, att_err=0.01)
+    Vs, _, flags, dhat = run_with_force(ctrl, x0, ctrl.theta0, inertia, FORCE, 1e-3, 20000, ref)
+    assert flags == 0.0 and np.all(np.isfinite(Vs))
+    np.testing.assert_allclose(dhat[-1], FORCE, atol=2e-3)
+    assert np.max(np.diff(Vs)) < 2e-3 * Vs[0]
+    assert Vs[-1] < 0.35 * Vs[0]  # what is left is V6's (I - I^)^2 terms: I^ is a gain here
+
+
+def test_without_the_cross_term_d_hat_need_not_converge():
+    """kappa_d = 0: V_F' is only -e2^T K2 h(e2) (F.7) and every (e1, d~) with
+    k1 eps2 h(e1) = -Gamma_e2 d~ is an equilibrium: d^ stops short of d, an offset stays."""
+    rng = np.random.default_rng(0)
+    ctrl = _force_ctrl(kappa_d=0.0)
+    inertia = VEH.inertia * (1 + rng.uniform(-0.3, 0.3, size=3))
+    x0 = initial(rng, 0.3, hover_ref, att_err=0.01)
+    _, _, flags, dhat = run_with_force(ctrl, x0, ctrl.theta0, inertia, FORCE, 1e-3, 20000, hover_ref)
+    assert flags == 0.0
+    assert np.max(np.abs(dhat[-1] - FORCE)) > 0.1
+
+
+def test_a_wrong_force_law_is_caught():
+    """Control: with the sign of (F.9) flipped the estimate runs away and V_F grows."""
+    rng = np.random.default_rng(0)
+    ctrl = _force_ctrl()
+    inertia = VEH.inertia * (1 + rng.uniform(-0.3, 0.3, size=3))
+    x0 = initial(rng, 0.3, hover_ref, att_err=0.01)
+    Vs, _, _, dhat = run_with_force(ctrl, x0, ctrl.theta0, inertia, FORCE, 1e-3, 5000, hover_ref,
+                                    law_sign=[1.0] * 6 + [-1.0] * 3)
+    fin = Vs[np.isfinite(Vs)]
+    assert fin.max() > 10 * Vs[0] or fin.size < Vs.size
+
+
+def _oracle_rhs(ctrl, t, z, inertia, force, ref):
+    """d/dt [x, theta] with the numpy reference law differentiating along the true flow."""
+    from sitl_ctl.records import ReferenceSample, VehicleState
+
+    p, v, w = z[0:3], z[3:6], z[10:13]
+    q = z[6:10] / np.linalg.norm(z[6:10])
+    pd, vd, ad, jd, sd = ref(t)
+    r = ts.reference_law(ctrl.gains, M, G, VehicleState(t, p, v, q, w),
+                         ReferenceSample(t, pd, vd, ad, jd, sd, 0.0, 0.0, 0.0), z[13:], true_force=force)
+    zd = np.empty_like(z)
+    zd[0:3] = v
+    zd[3:6] = np.array([0.0, 0.0, G]) - r["thrust_n"] / M * ts._R_ref(q).T @ np.array([0.0, 0.0, 1.0]) + force
+    zd[6] = -0.5 * q[1:] @ w
+    zd[7:10] = 0.5 * (q[0] * w + np.cross(q[1:], w))
+    ix, iy, iz = inertia
+    zd[10:13] = (np.array([(iy - iz) * w[1] * w[2], (iz - ix) * w[0] * w[2], (ix - iy) * w[0] * w[1]])
+                 + r["tau"]) / inertia
+    zd[13:] = r["theta_dot"]
+    P = ctrl._P[0]
+    V = (ts.lyapunov_kernel(r["e1"], r["e2"], r["q_e"], r["omega_e"], z[13:], P, inertia)
+         + ts.lyapunov_force_term(r["e1"], r["e2"], z[13:], P, force))
+    return zd, V
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("ref", [hover_ref, circle_ref])
+def test_V_F_nonincreasing_with_the_derivatives_of_the_proof(ref):
+    """(F.11): with omega_d and omega_alpha' the time derivatives along the true flow (what
+    (4.102) and (4.122) assume; an oracle here, by complex step on the numpy reference law),
+    V_F = V2 + V6 + (F.10) does not increase under a constant force: the d~ terms cancel.
+    Measured: no rise above 1e-10 V_F(0) at any of the 1500 RK4 steps."""
+    rng = np.random.default_rng(0)
+    ctrl = _force_ctrl()
+    inertia = VEH.inertia * (1 + rng.uniform(-0.3, 0.3, size=3))
+    x0 = initial(rng, 0.3, ref, att_err=0.01)
+    z = np.concatenate([x0, ctrl.theta0])
+    dt, Vs = 1e-3, []
+    for k in range(1500):
+        t = k * dt
+        k1, V = _oracle_rhs(ctrl, t, z, inertia, FORCE, ref)
+        Vs.append(V)
+        k2, _ = _oracle_rhs(ctrl, t + dt / 2, z + dt / 2 * k1, inertia, FORCE, ref)
+        k3, _ = _oracle_rhs(ctrl, t + dt / 2, z + dt / 2 * k2, inertia, FORCE, ref)
+        k4, _ = _oracle_rhs(ctrl, t + dt, z + dt * k3, inertia, FORCE, ref)
+        z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        z[6:10] /= np.linalg.norm(z[6:10])
+    Vs = np.array(Vs)
+    assert np.all(np.isfinite(Vs))
+    assert np.diff(Vs).max() <= 1e-10 * Vs[0], f"V_F rose by {np.diff(Vs).max():.3e} (V0 = {Vs[0]:.3e})"
+    assert Vs[-1] < 0.6 * Vs[0]
+    assert np.linalg.norm(z[19:22] - FORCE) < 0.5 * np.linalg.norm(FORCE)  # d^ on its way to d

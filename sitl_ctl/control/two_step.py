@@ -487,12 +487,15 @@ def lyapunov_kernel(e1, e2, qe, we, theta, P, true_inertia):
 
 
 @jit
-def lyapunov_force_term(theta, P, true_force):
-    """The extension's term of V (F.5): sum_i (d_i - d^_i)^2 / (2 gamma_d_i), d = F / m the
-    true constant force disturbance per unit mass (m/s^2, NED); 0 without the force estimate."""
+def lyapunov_force_term(e1, e2, theta, P, true_force):
+    """The extension's terms of V (F.10): kappa_d h(e1, eps1, eps2)^T Gamma_e2 e2 +
+    sum_i (d_i - d^_i)^2 / (2 gamma_d_i), d = F / m the true constant force disturbance per
+    unit mass (m/s^2, NED); 0 without the force estimate."""
     V = 0.0
     if P.force:
+        s = 1.0 / math.sqrt(P.eps1 + P.eps2 * (e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2))
         for i in range(3):
+            V += P.kappa_d * s * e1[i] * P.gamma_e2[i] * e2[i]
             V += 0.5 * (true_force[i] - theta[6 + i]) ** 2 / P.gamma_d[i]
     return V
 
@@ -586,7 +589,7 @@ class TwoStepController(ThetaInMemory):
         th = np.asarray(theta, float)
         return float(lyapunov_kernel(o["e1"][0], o["e2"][0], o["q_e"][0], o["omega_e"][0],
                                      th, self._P[0], np.asarray(true_inertia, float))
-                     + lyapunov_force_term(th, self._P[0], np.asarray(true_force, float)))
+                     + lyapunov_force_term(o["e1"][0], o["e2"][0], th, self._P[0], np.asarray(true_force, float)))
 
     def _output(self, t_s: float, o: np.ndarray) -> ControlOutput:
         r = o.reshape(())  # 0-d: r[name] is the field itself, a view
