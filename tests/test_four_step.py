@@ -77,10 +77,12 @@ def test_presets_hold_the_thesis_numbers():
 # ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("activation,e2_sat", [("triangular", 0.0), ("tanh", 0.0), ("triangular", 0.05)])
-def test_fast_kernel_equals_readable_reference(rng, activation, e2_sat):
+@pytest.mark.parametrize("activation,e2_sat,gamma_d", [("triangular", 0.0, 0.0), ("tanh", 0.0, 0.0),
+                                                     ("triangular", 0.05, 0.0), ("triangular", 0.05, 3.0)])
+def test_fast_kernel_equals_readable_reference(rng, activation, e2_sat, gamma_d):
+    """gamma_d > 0: with the force extension, d_hat inside its band (docs/force-disturbance.md)."""
     ctl = build_controller("four-step", VEH, "thesis-4step-sim",
-                           overrides={"activation": activation, "e2_sat_m_s": e2_sat})
+                           overrides={"activation": activation, "e2_sat_m_s": e2_sat, "gamma_d": [gamma_d] * 3})
     ref_traj = make_reference("circle", radius_m=1.0, omega_rad_s=0.7, altitude_m=1.0)
     for _ in range(40):
         t = rng.uniform(0, 10)
@@ -89,6 +91,8 @@ def test_fast_kernel_equals_readable_reference(rng, activation, e2_sat):
         x[0:3] += ref.p
         x[3:6] += ref.v
         theta = np.r_[rng.normal(scale=0.3, size=27), VEH.inertia * rng.uniform(0.5, 2.0, size=3)]
+        if gamma_d:
+            theta = np.r_[theta, rng.uniform(-1.0, 1.0, size=3)]
         co, thd = ctl.law(t, state_of(t, x), ref, theta)
         assert co.internals["tilt_limited"] == 0.0 and co.internals["fz_guard"] == 0.0
         r = fs.four_step_reference(state_of(t, x), ref, theta, ctl.gains, VEH.mass_kg, VEH.g_m_s2)

@@ -582,10 +582,14 @@ def _dM_dmu(mu_d, g, h=1e-20):
 
 
 def four_step_reference(state: VehicleState, ref: ReferenceSample, theta: np.ndarray, gains: FourStepGains,
-                        mass: float, g: float) -> dict:
+                        mass: float, g: float, true_force=None) -> dict:
     """The four-step law written out with the thesis's printed forms: Q_d by (C.5), omega_d =
     M(mu_d) mu_d' (D.14), omega_d' = (dM/dmu_d mu_d') mu_d' + M mu_d'', u_t' by (D.4).
-    Thrust commanded, q_d3 = 0, no limits (the regime where the fast path must equal it)."""
+    Thrust commanded, q_d3 = 0, no limits (the regime where the fast path must equal it).
+
+    With the force estimate (theta[30:33] = d_hat, unprojected): mu_d of (F.3), d_hat' of
+    (F.4), derivatives along V' = mu + d_hat (the law as implemented); ``true_force`` (F / m)
+    takes them along the true flow V' = mu + F / m instead (the proof's; an oracle)."""
     P, V, Q, w = state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s
     Kp = gains.Kp
     K1, K2, K3, K4 = (np.array(x) for x in (gains.K1, gains.K2, gains.K3, gains.K4))
@@ -596,21 +600,28 @@ def four_step_reference(state: VehicleState, ref: ReferenceSample, theta: np.nda
     e2 = alpha1 - V  # (4.18)
     a1d = K1 * e1d + ref.a
     mu_d = Kp * e1 + K2 * e2 + a1d  # (4.23)
+    d_hat = np.asarray(theta[THETA_SIZE:FORCE_THETA_SIZE], float) if gains.force else np.zeros(3)
+    d_hat_dot = -np.array(gains.gamma_d) * e2 if gains.force else np.zeros(3)  # (F.4)
+    mu_d = mu_d - d_hat  # (F.3)
+    oracle = true_force is not None
+    flow = np.asarray(true_force, float) if oracle else d_hat  # V' = mu + flow
     u_t = np.linalg.norm(mu_d - g * e3)  # (D.3)
     R_T = np.array([[1 - 2 * (Q[2] ** 2 + Q[3] ** 2), 2 * (Q[1] * Q[2] - Q[0] * Q[3]), 2 * (Q[0] * Q[2] + Q[1] * Q[3])],
                     [2 * (Q[1] * Q[2] + Q[0] * Q[3]), 1 - 2 * (Q[1] ** 2 + Q[3] ** 2), 2 * (Q[2] * Q[3] - Q[0] * Q[1])],
                     [2 * (Q[1] * Q[3] - Q[0] * Q[2]), 2 * (Q[2] * Q[3] + Q[0] * Q[1]), 1 - 2 * (Q[1] ** 2 + Q[2] ** 2)]])
     mu = g * e3 - u_t * R_T @ e3  # (4.2)
-    e1dd = ref.a - mu
+    e1dd = ref.a - mu - flow
     a1dd = K1 * e1dd + ref.j
-    e2d = a1d - mu  # (4.19)
-    mu_d_dot = Kp * e1d + K2 * e2d + a1dd
+    e2d = a1d - mu - flow  # (4.19)
+    mu_d_dot = Kp * e1d + K2 * e2d + a1dd - d_hat_dot
     u_t_dot = (mu_d - g * e3) @ mu_d_dot / u_t  # (D.4)
     S = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])  # (4.6)
     mu_dot = -u_t_dot * R_T @ e3 - u_t * R_T @ S @ e3  # (4.5)
-    a1ddd = K1 * (ref.j - mu_dot) + ref.s
-    e2dd = a1dd - mu_dot
-    mu_d_ddot = Kp * e1dd + K2 * e2dd + a1ddd
+    v_ddot = mu_dot + (0.0 if oracle else d_hat_dot)  # V''; the true d is constant
+    a1ddd = K1 * (ref.j - v_ddot) + ref.s
+    e2dd = a1dd - v_ddot
+    d_hat_ddot = -np.array(gains.gamma_d) * e2d if gains.force else np.zeros(3)
+    mu_d_ddot = Kp * e1dd + K2 * e2dd + a1ddd - d_hat_ddot
     q_d = att.q_d_thesis(mu_d, g)  # (C.5)
     M = att.M_matrix(mu_d, g)  # (D.14)
     w_d = M @ mu_d_dot
@@ -647,9 +658,10 @@ def four_step_reference(state: VehicleState, ref: ReferenceSample, theta: np.nda
     tau = I_hat * u  # (4.78)
     rho_dot = we[:, None] * xi / np.array(gains.gamma)[:, None] - np.array(gains.sigma)[:, None] * rho  # (4.63)
     I_dot = -we * u / np.array(gains.lam) - np.array(gains.nu) * I_hat  # (4.67)
+    theta_dot = np.r_[rho_dot.ravel(), I_dot, d_hat_dot] if gains.force else np.r_[rho_dot.ravel(), I_dot]
     return dict(e1=e1, e2=e2, mu_d=mu_d, mu_d_dot=mu_d_dot, mu_d_ddot=mu_d_ddot, q_d=q_d, omega_d=w_d,
                 omega_d_dot=w_d_dot, q_e=Qe, omega_alpha=wa, omega_e=we, omega_alpha_dot=wa_dot, tau=tau,
-                thrust=mass * u_t, theta_dot=np.r_[rho_dot.ravel(), I_dot])
+                thrust=mass * u_t, theta_dot=theta_dot)
 
 
 # ---------------------------------------------------------------------------------------
