@@ -447,3 +447,170 @@ def test_yaw_setpoint_extension_and_thesis_heading():
     x0[6:10] = euler_to_q(0.0, 0.0, 0.3)
     errs, tilts, outs, plant = _fly(make("4step-sampled", yaw_mode="thesis"), ref_traj, 4.0, x0=x0)
     assert abs(q_to_euler(plant.x[6:10])[2]) < 1e-3
+
+
+# ---------------------------------------------------------------------------------------
+# The force-disturbance extension (docs/force-disturbance.md): V_F = V4 + V5 + (F.5)
+# ---------------------------------------------------------------------------------------
+
+from sitl_ctl._jit import jit  # noqa: E402
+from test_lyapunov_two_step import _ref_into  # noqa: E402  (circle / hover set-points and derivatives)
+
+FORCE = np.array([0.6, -0.4, 0.2])  # F / m, m/s^2 NED, unknown to the law
+J_SPHERE = np.full(3, 0.01)  # kg m^2: f of (4.54) is 0, so the true NN weights are 0 and V5 is known
+
+
+def _force_ctl(**over):
+    """4step-sampled+force without leakage (sigma = nu = 0: (4.82)'s terms), V5 against the
+    plant's inertia."""
+    ctl = build_controller("four-step", VEH, "4step-sampled+force", ControllerOptions(mode="continuous"),
+                           overrides={"sigma": [0.0] * 3, "nu": [0.0] * 3, **over})
+    P = ctl._P.copy()
+    P["use_yaw"], P["exact"], P["adapt"] = False, True, True
+    P["I_ref"] = J_SPHERE
+    return ctl, P
+
+
+@jit
+def _stage4(t, z, force, P, R, w, mem, refbuf, zd):
+    """d/dt [x, theta] of the plant (4.1)-(4.4) with inertia J_SPHERE and F / m = force."""
+    _ref_into(t, R, w, -1.0, refbuf)
+    x = z[:13]
+    out = fs.four_step_kernel(t, x[0:3], x[3:6], x[6:10], x[10:13], refbuf[0], refbuf[1], refbuf[2], refbuf[3],
+                              refbuf[4], 0.0, 0.0, 0.0, math.nan, z[13:], P, mem, 0.0)
+    o = out[0]
+    thrust = o.thrust_n
+    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
+    w1, w2, w3 = x[10], x[11], x[12]
+    g, m = P[0].g, P[0].mass
+    zd[0], zd[1], zd[2] = x[3], x[4], x[5]
+    zd[3] = -thrust / m * 2 * (q1 * q3 + q0 * q2) + force[0]
+    zd[4] = -thrust / m * 2 * (q2 * q3 - q0 * q1) + force[1]
+    zd[5] = g - thrust / m * (1 - 2 * (q1 * q1 + q2 * q2)) + force[2]
+    zd[6] = -0.5 * (q1 * w1 + q2 * w2 + q3 * w3)
+    zd[7] = 0.5 * (q0 * w1 + q2 * w3 - q3 * w2)
+    zd[8] = 0.5 * (q0 * w2 + q3 * w1 - q1 * w3)
+    zd[9] = 0.5 * (q0 * w3 + q1 * w2 - q2 * w1)
+    for i in range(3):  # spherical inertia: no gyroscopic term
+        zd[10 + i] = o.torque_nm[i] / 0.01
+    for i in range(z.size - 13):
+        zd[13 + i] = o.theta_dot[i]
+    return out
+
+
+@jit
+def _run4(z0, force, P, R, w, dt, n, law_sign):
+    mem = np.zeros(1, dtype=fs.FourStepMemory)
+    refbuf = np.zeros((5, 3))
+    z = z0.copy()
+    nz = z.size
+    k1, k2, k3, k4 = np.empty(nz), np.empty(nz), np.empty(nz), np.empty(nz)
+    Vs = np.empty(n + 1)
+    dhat = np.empty((n + 1, 3))
+    e1n = np.empty(n + 1)
+    t = 0.0
+    for k in range(n + 1):
+        out = _stage4(t, z, force, P, R, w, mem, refbuf, k1)
+        V = out[0].V  # V4 + V5 with the true weights (0) and inertia
+        for i in range(3):
+            V += 0.5 * (force[i] - z[13 + 30 + i]) ** 2 / P[0].gamma_d[i]  # (F.5)
+        Vs[k] = V
+        dhat[k] = z[43:46]
+        e1n[k] = math.sqrt(out[0].e1[0] ** 2 + out[0].e1[1] ** 2 + out[0].e1[2] ** 2)
+        if k == n:
+            break
+        _stage4(t + dt / 2, z + dt / 2 * k1, force, P, R, w, mem, refbuf, k2)
+        _stage4(t + dt / 2, z + dt / 2 * k2, force, P, R, w, mem, refbuf, k3)
+        _stage4(t + dt, z + dt * k3, force, P, R, w, mem, refbuf, k4)
+        for i in range(law_sign.size):
+            k1[13 + i] *= law_sign[i]
+            k2[13 + i] *= law_sign[i]
+            k3[13 + i] *= law_sign[i]
+            k4[13 + i] *= law_sign[i]
+        z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        qn = math.sqrt(z[6] ** 2 + z[7] ** 2 + z[8] ** 2 + z[9] ** 2)
+        for i in range(6, 10):
+            z[i] /= qn
+        t += dt
+    return Vs, dhat, e1n
+
+
+def _z0(ctl, rng, R):
+    x = random_x(rng, pos=0.2, vel=0.05, ang=0.02, rate=0.05)
+    x[0] += R
+    x[2] -= 1.0
+    x[3:6] += [0.0, R * 1.0, 0.0]
+    return np.r_[x, ctl.theta]
+
+
+@pytest.mark.parametrize("R", [0.0, 0.5])
+def test_force_estimate_converges_and_removes_the_offset(R):
+    """Continuous time, the law as implemented (derivatives along V' = mu + d_hat), hover and
+    a circle under a constant force: d_hat -> d and e1 -> 0. V_F = V4 + V5 + (F.5) is not
+    exactly non-increasing (the d~^T rho term of (F.12)); measured, its largest one-step rise
+    is 7e-6 V_F(0) (hover and circle), 0.8 s in, while d~ is large; the bound is 14x that."""
+    ctl, P = _force_ctl()
+    Vs, dhat, e1n = _run4(_z0(ctl, np.random.default_rng(1), R), FORCE, P, R, 1.0, 1e-3, 20000,
+                          np.ones(33))
+    assert np.all(np.isfinite(Vs))
+    np.testing.assert_allclose(dhat[-1], FORCE, atol=2e-3)
+    assert e1n[-1] < 1e-3
+    assert np.max(np.diff(Vs)) < 1e-4 * Vs[0]
+    assert Vs[-1] < 0.5 * Vs[0]
+
+
+def test_four_step_force_law_flipped_is_caught():
+    """Control: with the sign of (F.4) flipped V_F grows and d_hat runs to its band's edge."""
+    ctl, P = _force_ctl()
+    sign = np.ones(33)
+    sign[30:] = -1.0
+    Vs, dhat, _ = _run4(_z0(ctl, np.random.default_rng(1), 0.0), FORCE, P, 0.0, 1.0, 1e-3, 5000, sign)
+    fin = Vs[np.isfinite(Vs)]
+    assert fin.max() > 2 * Vs[0] or fin.size < Vs.size
+
+
+@pytest.mark.slow
+def test_V_F_nonincreasing_with_the_derivatives_of_the_proof():
+    """(F.11): with omega_d and omega_alpha' along the true flow (an oracle: the readable
+    reference told F / m), V_F does not increase under a constant force, from a 0.2 m error.
+    Measured: no rise above 1e-10 V_F(0) at any of the 1500 RK4 steps."""
+    ctl, P = _force_ctl()
+    g = ctl.gains
+    z = _z0(ctl, np.random.default_rng(1), 0.0)
+    p_d = np.array([0.0, 0.0, -1.0])
+    ref = ReferenceSample(0.0, p_d, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), 0.0, 0.0, 0.0)
+
+    def f(t, z):
+        q = z[6:10] / np.linalg.norm(z[6:10])
+        r = fs.four_step_reference(VehicleState(t, z[0:3], z[3:6], q, z[10:13]), ref, z[13:], g,
+                                   VEH.mass_kg, VEH.g_m_s2, true_force=FORCE)
+        zd = np.empty_like(z)
+        zd[0:3] = z[3:6]
+        zd[3:6] = derivative(np.r_[z[0:6], q, z[10:13]], r["thrust"], r["tau"], VEH.mass_kg, VEH.g_m_s2,
+                             J_SPHERE, 0.0, np.zeros(3))[3:6] + FORCE
+        zd[6] = -0.5 * q[1:] @ z[10:13]
+        zd[7:10] = 0.5 * (q[0] * z[10:13] + np.cross(q[1:], z[10:13]))
+        zd[10:13] = r["tau"] / J_SPHERE
+        zd[13:] = r["theta_dot"]
+        rho, ihat, dhat = z[13:40], z[40:43], z[43:46]
+        V = (0.5 * g.Kp * r["e1"] @ r["e1"] + 0.5 * r["e2"] @ r["e2"] + r["q_e"][1:] @ r["q_e"][1:]
+             + (r["q_e"][0] - 1) ** 2 + 0.5 * r["omega_e"] @ r["omega_e"]  # V4 (4.46)
+             + 0.5 * np.sum(np.repeat(g.gamma, 9) * rho ** 2)  # V5 (4.56), true weights 0
+             + 0.5 * np.sum(np.array(g.lam) / J_SPHERE * (J_SPHERE - ihat) ** 2)
+             + 0.5 * np.sum((FORCE - dhat) ** 2 / np.array(g.gamma_d)))  # (F.5)
+        return zd, V
+
+    dt, Vs = 1e-3, []
+    for k in range(1500):
+        t = k * dt
+        k1, V = f(t, z)
+        Vs.append(V)
+        k2, _ = f(t + dt / 2, z + dt / 2 * k1)
+        k3, _ = f(t + dt / 2, z + dt / 2 * k2)
+        k4, _ = f(t + dt, z + dt * k3)
+        z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        z[6:10] /= np.linalg.norm(z[6:10])
+    Vs = np.array(Vs)
+    assert np.all(np.isfinite(Vs))
+    assert np.diff(Vs).max() <= 1e-10 * Vs[0], f"V_F rose by {np.diff(Vs).max():.3e} (V0 = {Vs[0]:.3e})"
+    assert Vs[-1] < 0.8 * Vs[0]
