@@ -152,3 +152,39 @@ def test_the_command_on_an_existing_cluster(dask_scheduler):
     assert doc["runs"][0]["rmse_position_m"] == inline.rmse_position_m
     r = CliRunner().invoke(main, ["compare", "--inline", "--scheduler", dask_scheduler])
     assert r.exit_code == 2 and "exclude each other" in r.output
+
+
+def test_presets_add_arms_labelled_by_preset():
+    cases = C.cases_for(["cascade"], [C.Task.CIRCLE], [C.Condition.WIND_5], 1.0, 0,
+                        presets=["4step-sampled+force", "2step-sampled+force"])
+    assert [(c.controller, c.preset, c.label) for c in cases] == [
+        ("cascade", None, "cascade"),
+        ("four-step", "4step-sampled+force", "four-step [4step-sampled+force]"),
+        ("two-step", "2step-sampled+force", "two-step [2step-sampled+force]")]
+    assert C.sim_config(cases[1]).preset == "4step-sampled+force"
+    assert C.sim_config(cases[0]).preset is None  # the controller's default
+
+
+def test_ratio_table_is_over_the_best_baseline_that_kept_control():
+    rows = [C.CaseResult("cascade", "circle", "wind-5", 1.0, rmse_position_m=0.10, max_tilt_deg=10.0),
+            C.CaseResult("se3", "circle", "wind-5", 1.0, rmse_position_m=0.05, max_tilt_deg=120.0),  # inverted
+            C.CaseResult("two-step [x]", "circle", "wind-5", 1.0, rmse_position_m=0.03, max_tilt_deg=10.0),
+            C.CaseResult("four-step", "circle", "wind-5", 1.0, rmse_position_m=0.2, diverged=True)]
+    table = C.baseline_ratio_table(rows, ["cascade", "se3", "two-step [x]", "four-step"], [C.Task.CIRCLE],
+                                   [C.Condition.WIND_5])
+    assert "| circle | two-step [x] | 0.30 |" in table  # over cascade's 0.10: se3 lost control
+    assert "| circle | four-step | lost |" in table
+    assert "cascade |" not in table.split("\n", 2)[2]  # baselines get no row of their own
+    assert C.baseline_ratio_table(rows[2:], ["two-step [x]", "four-step"], [C.Task.CIRCLE],
+                                  [C.Condition.WIND_5]) == ""
+
+
+def test_a_preset_through_the_command():
+    r = CliRunner().invoke(main, ["compare", "--duration", "1", "--inline", "--controller", "cascade",
+                                  "--preset", "2step-sampled+force", "--task", "hover-gusts",
+                                  "--condition", "wind-5"])
+    assert r.exit_code == 0, r.output
+    assert "| hover + gusts | two-step [2step-sampled+force] |" in r.stdout
+    assert "over the best baseline's" in r.stdout
+    r = CliRunner().invoke(main, ["compare", "--preset", "no-such-preset"])
+    assert r.exit_code == 2 and "no-such-preset" in r.output
