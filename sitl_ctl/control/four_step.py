@@ -54,8 +54,12 @@ on top, theta is projected into a band: I_hat_min <= I_hat <= I_hat_max, |rho_ha
 rho_hat_max. In the law the projection zeroes a rate that pushes an estimate out of its
 band (the projection operator); the sampled step clips after its Euler step (``project``).
 
-Extension (off in the thesis presets): ``e2_sat_m_s`` > 0 passes e2 through a smooth
-saturation where it enters -W e2 of (4.44), for sampled flight through a saturating mixer.
+Extensions (off in the thesis presets): ``e2_sat_m_s`` > 0 passes e2 through a smooth
+saturation where it enters -W e2 of (4.44), for sampled flight through a saturating mixer;
+``gamma_d`` > 0 adds an adaptive estimate d_hat of a constant force per unit mass
+(docs/force-disturbance.md): theta = [rho_hat, I_hat, d_hat] (33), mu_d^F = mu_d - d_hat (F.3),
+d_hat' = Proj(-gamma_d e2) with |d_hat_i| <= d_max (F.4), (F.6), the derivatives taken along
+V' = mu + d_hat.
 
 Where the thesis is silent, the choices are written at the spot ("Choice:").
 

@@ -34,6 +34,13 @@ Slips and choices (docs/thesis-notes.md):
   gains; the sampled step's projection (``project_kernel``) keeps I^ >= I_HAT_MIN always,
   and inside a band around the nominal inertia when ``projection`` is on.
 
+Extension (not in the thesis, off unless ``gamma_d`` > 0; docs/force-disturbance.md): an
+adaptive estimate d^ of a constant force per unit mass, theta = [delta^, I^, d^] (9):
+    mu_d^F = mu_d - d^                                                  (F.3)
+    e2_bar = e2 + kappa_d h(e1, eps1, eps2), in omega_alpha (4.106)     (F.8)
+    d^' = Proj(-gamma_d Gamma_e2 e2_bar), |d^_i| <= d_max               (F.9), (F.6)
+and the derivatives below are taken along V' = mu + d^.
+
 The derivatives the law needs are exact along the model (ControllerOptions.derivatives =
 "exact"): omega_alpha depends on (t, P, V, Q) only, not on omega, so omega_alpha' is its
 derivative along (1, V, mu(Q, T), 1/2 Q ⊙ [0, omega]) (4.1)-(4.3); no circularity. The kernel
