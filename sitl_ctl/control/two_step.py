@@ -34,6 +34,13 @@ Slips and choices (docs/thesis-notes.md):
   gains; the sampled step's projection (``project_kernel``) keeps I^ >= I_HAT_MIN always,
   and inside a band around the nominal inertia when ``projection`` is on.
 
+Extension (not in the thesis, off unless ``gamma_d`` > 0; docs/force-disturbance.md): an
+adaptive estimate d^ of a constant force per unit mass, theta = [delta^, I^, d^] (9):
+    mu_d^F = mu_d - d^                                                  (F.3)
+    e2_bar = e2 + kappa_d h(e1, eps1, eps2), in omega_alpha (4.106)     (F.8)
+    d^' = Proj(-gamma_d Gamma_e2 e2_bar), |d^_i| <= d_max               (F.9), (F.6)
+and the derivatives below are taken along V' = mu + d^.
+
 The derivatives the law needs are exact along the model (ControllerOptions.derivatives =
 "exact"): omega_alpha depends on (t, P, V, Q) only, not on omega, so omega_alpha' is its
 derivative along (1, V, mu(Q, T), 1/2 Q ⊙ [0, omega]) (4.1)-(4.3); no circularity. The kernel
@@ -76,7 +83,8 @@ from sitl_ctl.params import ParamError, from_mapping, require
 from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
 
 __all__ = ["TwoStepGains", "TwoStepController", "build", "reference_law", "I_HAT_MIN",
-           "two_step_kernel", "TwoStepParams", "TwoStepMemory", "TwoStepOutput", "lyapunov_kernel"]
+           "two_step_kernel", "TwoStepParams", "TwoStepMemory", "TwoStepOutput", "lyapunov_kernel",
+           "lyapunov_force_term"]
 
 I_HAT_MIN = 1e-6  # kg m^2: floor of I^ applied by ``project`` (the sampled shell)
 
@@ -107,6 +115,19 @@ class TwoStepGains:
     delta_max: float = 2.0
     # "filtered" derivatives: time constant of the first-order filter on d(omega_alpha)/dt.
     deriv_filter_tau_s: float = 0.02
+    # Extension (not in the thesis; docs/force-disturbance.md): an adaptive estimate d^ of a
+    # constant force disturbance per unit mass (m/s^2, NED) in (4.2), subtracted from mu_d
+    # (4.93), with d^' = Proj(-gamma_d Gamma_e2 e2), |d^_i| <= d_max. gamma_d = 0 (the
+    # default) is off: the law is exactly the thesis's and theta keeps its six entries.
+    gamma_d: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    d_max: float = 3.0
+    # With the force estimate on: e2 enters omega_alpha (4.106) and the law of d^ as
+    # e2 + kappa_d h(e1, eps1, eps2), the cross term that lets d^ converge to d (F.8).
+    kappa_d: float = 0.0
+
+    @property
+    def force(self) -> bool:
+        return any(x > 0 for x in self.gamma_d)
 
     def __post_init__(self) -> None:
         for name in ("eps1", "eps2", "eps3", "eps4", "k1"):
@@ -126,6 +147,12 @@ class TwoStepGains:
                 f"inertia_band must be (lo, hi) with 0 < lo < hi, got {self.inertia_band}")
         require(self.delta_max > 0, f"delta_max must be > 0, got {self.delta_max}")
         require(self.deriv_filter_tau_s >= 0, "deriv_filter_tau_s must be >= 0")
+        require(len(self.gamma_d) == 3 and all(math.isfinite(x) and x >= 0 for x in self.gamma_d),
+                f"gamma_d must be three numbers >= 0 (0 = no force estimate), got {self.gamma_d}")
+        require(all(x > 0 for x in self.gamma_d) or not any(x > 0 for x in self.gamma_d),
+                f"gamma_d must be all zero (off) or all positive, got {self.gamma_d}")
+        require(math.isfinite(self.d_max) and self.d_max > 0, f"d_max must be > 0, got {self.d_max}")
+        require(math.isfinite(self.kappa_d) and self.kappa_d >= 0, f"kappa_d must be >= 0, got {self.kappa_d}")
 
 
 # The kernel's records (sitl_ctl.control.common describes the layout every controller uses).
@@ -137,19 +164,22 @@ TwoStepParams = record_dtype([
     ("tau_f", "f8"),  # s, filter of the "filtered" omega_alpha'
     ("mass", "f8"), ("g", "f8"), ("max_tilt_rad", "f8"),
     ("use_yaw", "?"), ("exact", "?"), ("adapt", "?"), ("projection", "?"),
-    ("theta0", "f8", 6), ("lo", "f8", 6), ("hi", "f8", 6),  # initial estimates and the band of ``project``
+    # extension: the force estimate d^ (docs/force-disturbance.md); n_theta = 6, or 9 with it
+    ("force", "?"), ("gamma_d", "f8", 3), ("d_max", "f8"), ("kappa_d", "f8"), ("n_theta", "i8"),
+    ("theta0", "f8", 9), ("lo", "f8", 9), ("hi", "f8", 9),  # initial estimates and the band of ``project``
 ])
 TwoStepMemory = record_dtype([
-    ("theta", "f8", 6),  # [delta^ (3), I^ (3)]
+    ("theta", "f8", 9),  # [delta^ (3), I^ (3)] and, with the force estimate, d^ (3)
     # "filtered" derivatives: the previous tick's time, omega_alpha and filtered omega_alpha'
     ("filt_valid", "?"), ("filt_t", "f8"), ("filt_wa", "f8", 3), ("filt_wad", "f8", 3),
 ])
 TwoStepOutput = record_dtype([
     ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4),  # T (D.2), tau (4.122), Q_d
-    ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", 6),  # (4.106), (4.93), (4.115), (4.119)
+    ("omega_alpha", "f8", 3), ("mu_d", "f8", 3), ("theta_dot", "f8", 9),  # (4.106), (4.93), (4.115), (4.119), d^'
+
     ("e1", "f8", 3), ("e2", "f8", 3), ("q_e", "f8", 4), ("omega_e", "f8", 3), ("omega_d", "f8", 3),
     ("omega_alpha_dot", "f8", 3), ("mu_d_eff", "f8", 3), ("u_t", "f8"),
-    ("theta", "f8", 6),  # the estimates this output used
+    ("theta", "f8", 9),  # the estimates this output used (the first n_theta)
     ("tilt_limited", "f8"), ("assumption1_guard", "f8"), ("thrust_floor", "f8"),
     ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]
 ])
@@ -166,7 +196,10 @@ def make_params(gains: TwoStepGains, mass: float, g: float, max_tilt_rad: float,
     r["tau_f"] = gains.deriv_filter_tau_s
     r["mass"], r["g"], r["max_tilt_rad"] = mass, g, max_tilt_rad
     r["use_yaw"], r["exact"], r["adapt"], r["projection"] = use_yaw, exact, adapt, gains.projection
-    r["theta0"], r["lo"], r["hi"] = theta0, lo, hi
+    r["force"], r["gamma_d"], r["d_max"], r["kappa_d"] = gains.force, gains.gamma_d, gains.d_max, gains.kappa_d
+    n = 9 if gains.force else 6
+    r["n_theta"] = n
+    r["theta0"][:n], r["lo"][:n], r["hi"][:n] = theta0, lo, hi
     return P
 
 
@@ -179,7 +212,7 @@ def _safe_output(r, mass, g, thrust_given, theta, code):
         r.thrust_n = thrust_given
     else:
         r.thrust_n = mass * g if (math.isfinite(mass) and math.isfinite(g)) else 0.0
-    for i in range(min(theta.shape[0], 6)):
+    for i in range(min(theta.shape[0], 9)):
         if math.isfinite(theta[i]):
             r.theta[i] = theta[i]
     r.invalid_input = 1.0
@@ -196,7 +229,7 @@ def _output_finite(r):
         ok = ok and math.isfinite(r.mu_d_eff[i])
     for i in range(4):
         ok = ok and math.isfinite(r.q_d[i]) and math.isfinite(r.q_e[i])
-    for i in range(6):
+    for i in range(9):
         ok = ok and math.isfinite(r.theta_dot[i])
     return ok
 
@@ -232,9 +265,29 @@ def _law(r, x, theta, P, M):
     # mu_d (4.93): value first (it fixes T, hence mu)
     h1 = h_jet(e1, e2, z3, eps1, eps2)
     h2 = h_jet(e2, z3, z3, eps3, eps4)
+
+    # Extension (docs/force-disturbance.md): the force estimate d^ = theta[6:9] enters mu_d
+    # as -d^ (F.3), and the model the derivatives are taken along is V' = mu + d^. With it
+    # e2 couples into omega_alpha and d^ as e2_bar = e2 + kappa_d h(e1, eps1, eps2) (F.8);
+    # d^' = -gamma_d Gamma_e2 e2_bar (F.9), zeroed where it would leave |d^_i| <= d_max (F.6).
+    force = P.force
+    dh = np.zeros(3)  # d^
+    dhd = np.zeros(3)  # d^' (projected)
+    dgain = np.zeros(3)  # d(d^')/d(e2_bar), 0 where the projection holds d^
+    kd = P.kappa_d if force else 0.0
+    if force:
+        for i in range(3):
+            dh[i] = theta[6 + i]
+            rate = -P.gamma_d[i] * ge[i] * (e2[i] + kd * h1[0, i])
+            held = (dh[i] >= P.d_max and rate > 0.0) or (dh[i] <= -P.d_max and rate < 0.0)
+            if P.adapt and not held:
+                dhd[i] = rate
+                dgain[i] = -P.gamma_d[i] * ge[i]
     mud = np.empty(3)
     for i in range(3):
         mud[i] = ad[i] + (k1 * eps2 * h1[0, i] + P.k2[i] * h2[0, i]) / ge[i]
+        if force:
+            mud[i] -= dh[i]  # (F.3)
 
     ug = math.nan if commanded else thrust_given / mass
     yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad = x.yaw, x.yaw_rate, x.yaw_acc, P.use_yaw, P.max_tilt_rad
@@ -254,12 +307,16 @@ def _law(r, x, theta, P, M):
     e2d = np.empty(3)
     for i in range(3):
         e2d[i] = ad[i] - mu[i]  # e2' = V_d' - V'
+        if force:
+            e2d[i] -= dh[i]  # along V' = mu + d^
 
     # mu_d' (4.131)
     h2 = h_jet(e2, e2d, z3, eps3, eps4)
     mudd = np.empty(3)
     for i in range(3):
         mudd[i] = jd[i] + (k1 * eps2 * h1[1, i] + P.k2[i] * h2[1, i]) / ge[i]
+        if force:
+            mudd[i] -= dhd[i]
 
     if exact:
         da = desired_attitude_kernel(mud, mudd, z3, g, ug, yaw, yaw_rate, yaw_acc, use_yaw, max_tilt_rad)
@@ -267,11 +324,16 @@ def _law(r, x, theta, P, M):
         # mu' = -u' b3 - u b3' ; e2'' = V_d'' - mu'
         e2dd = np.array([jd[0] + ud * b1 + u * bd1, jd[1] + ud * b2 + u * bd2,
                          jd[2] + ud * b3 + u * bd3])
+        if force:
+            for i in range(3):
+                e2dd[i] -= dhd[i]  # V'' = mu' + d^'
         h1 = h_jet(e1, e2, e2d, eps1, eps2)
         h2 = h_jet(e2, e2d, e2dd, eps3, eps4)
         muddd = np.empty(3)
         for i in range(3):
             muddd[i] = sd[i] + (k1 * eps2 * h1[2, i] + P.k2[i] * h2[2, i]) / ge[i]  # (4.133)
+            if force:
+                muddd[i] -= dgain[i] * (e2d[i] + kd * h1[1, i])  # d^'' = -gamma_d Gamma_e2 e2_bar'
     else:
         ud = 0.0
         muddd = z3
@@ -295,6 +357,11 @@ def _law(r, x, theta, P, M):
     # W = (2 u_t k-bar)^T (A.22); omega_alpha (4.106): -W Gamma^T e2 = -2 u_t k-bar^T (Gamma e2)
     K = kbar(Q, qe)
     ge2 = np.array([ge[0] * e2[0], ge[1] * e2[1], ge[2] * e2[2]])
+    e2bd = e2d.copy()  # e2' (e2_bar' with the extension)
+    if force:  # Gamma_e2 e2_bar (F.8) and e2_bar'
+        for i in range(3):
+            ge2[i] = ge[i] * (e2[i] + kd * h1[0, i])
+            e2bd[i] += kd * h1[1, i]
     wa = np.empty(3)
     for i in range(3):
         wa[i] = (-2.0 * u * (K[0, i] * ge2[0] + K[1, i] * ge2[1] + K[2, i] * ge2[2])
@@ -308,8 +375,8 @@ def _law(r, x, theta, P, M):
             wad[i] = (-2.0 * (ud * K[0, i] + u * Kd[0, i]) * ge2[0]
                       - 2.0 * (ud * K[1, i] + u * Kd[1, i]) * ge2[1]
                       - 2.0 * (ud * K[2, i] + u * Kd[2, i]) * ge2[2]
-                      - 2.0 * u * (K[0, i] * ge[0] * e2d[0] + K[1, i] * ge[1] * e2d[1]
-                                   + K[2, i] * ge[2] * e2d[2])
+                      - 2.0 * u * (K[0, i] * ge[0] * e2bd[0] + K[1, i] * ge[1] * e2bd[1]
+                                   + K[2, i] * ge[2] * e2bd[2])
                       - P.kq[i] * qed[1 + i] + da.omega_d_dot[i])
     else:
         # backward difference of omega_alpha between ticks, first-order filtered
@@ -337,6 +404,8 @@ def _law(r, x, theta, P, M):
         if P.adapt:
             r.theta_dot[i] = we[i] * cross[i] / P.gamma[i]  # (4.115)
             r.theta_dot[3 + i] = -we[i] * ui / P.lam[i]  # (4.119)
+            if force:
+                r.theta_dot[6 + i] = dhd[i]  # (F.4), (F.6)
         r.e1[i] = e1[i]
         r.e2[i] = e2[i]
         r.omega_alpha[i] = wa[i]
@@ -348,7 +417,7 @@ def _law(r, x, theta, P, M):
     for i in range(4):
         r.q_d[i] = QD[i]
         r.q_e[i] = qe[i]
-    for i in range(6):
+    for i in range(P.n_theta):
         r.theta[i] = theta[i]
     # (D.2); a given (pilot's) thrust passes through, a negative one (impossible) as 0
     r.thrust_n = mass * u if commanded else max(thrust_given, 0.0)
@@ -360,14 +429,15 @@ def _law(r, x, theta, P, M):
 
 @jit
 def project_kernel(theta, P, out):
-    """theta into ``out``: NaN -> theta0; inside [P.lo, P.hi] when ``projection``; I^ >= I_HAT_MIN."""
-    for i in range(6):
+    """theta into ``out``: NaN -> theta0; inside [P.lo, P.hi] when ``projection``; I^ >= I_HAT_MIN;
+    the force estimate d^ (theta[6:9], when on) always inside |d^_i| <= d_max (F.6)."""
+    for i in range(P.n_theta):
         x = theta[i]
         if not math.isfinite(x):
             x = P.theta0[i]
-        if P.projection:
+        if P.projection or i >= 6:
             x = min(max(x, P.lo[i]), P.hi[i])
-        if i >= 3:
+        if 3 <= i < 6:
             x = max(x, I_HAT_MIN)
         out[i] = x
 
@@ -379,7 +449,7 @@ def two_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_a
     o = np.zeros(1, dtype=TwoStepOutput)
     r = o[0]
     P0, M0 = P[0], M[0]
-    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 6)
+    code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P0.n_theta)
     if code == VALID:
         Q = unit_q(q)
         x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
@@ -393,8 +463,8 @@ def two_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_a
         return o
     if dt > 0.0 and math.isfinite(dt):
         if P0.adapt:
-            th = np.empty(6)
-            for i in range(6):
+            th = np.empty(P0.n_theta)
+            for i in range(P0.n_theta):
                 th[i] = theta[i] + dt * r.theta_dot[i]  # Euler (ZOH)
             project_kernel(th, P0, M0.theta)
         if not P0.exact:
@@ -420,6 +490,20 @@ def lyapunov_kernel(e1, e2, qe, we, theta, P, true_inertia):
         V += 0.5 * P.gamma[i] * (delta[i] - theta[i]) ** 2  # (4.110)
         V += 0.5 * P.lam[i] * (true_inertia[i] - theta[3 + i]) ** 2 / true_inertia[i]
     V += (qe[0] - 1.0) ** 2
+    return V
+
+
+@jit
+def lyapunov_force_term(e1, e2, theta, P, true_force):
+    """The extension's terms of V (F.10): kappa_d h(e1, eps1, eps2)^T Gamma_e2 e2 +
+    sum_i (d_i - d^_i)^2 / (2 gamma_d_i), d = F / m the true constant force disturbance per
+    unit mass (m/s^2, NED); 0 without the force estimate."""
+    V = 0.0
+    if P.force:
+        s = 1.0 / math.sqrt(P.eps1 + P.eps2 * (e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2))
+        for i in range(3):
+            V += P.kappa_d * s * e1[i] * P.gamma_e2[i] * e2[i]
+            V += 0.5 * (true_force[i] - theta[6 + i]) ** 2 / P.gamma_d[i]
     return V
 
 
@@ -458,6 +542,12 @@ class TwoStepController(ThetaInMemory):
         lo, hi = self.gains.inertia_band
         self._lo = np.concatenate([np.full(3, -self.gains.delta_max), lo * self._nominal_inertia])
         self._hi = np.concatenate([np.full(3, self.gains.delta_max), hi * self._nominal_inertia])
+        if self.gains.force:  # theta = [delta^, I^, d^], d^ from 0 inside |d^_i| <= d_max
+            dm = self.gains.d_max
+            self.theta0 = np.concatenate([self.theta0, np.zeros(3)])
+            self._lo = np.concatenate([self._lo, np.full(3, -dm)])
+            self._hi = np.concatenate([self._hi, np.full(3, dm)])
+        self.n_theta = self.theta0.size
         self._mass = float(self.vehicle.mass_kg)
         self._g = float(self.vehicle.g_m_s2)
         self._tilt = math.radians(o.max_tilt_deg)
@@ -481,11 +571,12 @@ class TwoStepController(ThetaInMemory):
     def law(self, t_s: float, state: VehicleState, ref: ReferenceSample, theta: np.ndarray,
             thrust_n: float | None = None) -> tuple[ControlOutput, np.ndarray]:
         o = self.evaluate(t_s, state, ref, theta, thrust_n)
-        return self._output(t_s, o), o["theta_dot"][0]
+        return self._output(t_s, o), o["theta_dot"][0][:self.n_theta]
 
     def project(self, theta: np.ndarray) -> np.ndarray:
-        """Keep theta inside its band (``projection``); I^ always >= I_HAT_MIN; NaN -> theta0."""
-        out = np.empty(6)
+        """Keep theta inside its band (``projection``); I^ always >= I_HAT_MIN; d^ always inside
+        |d^_i| <= d_max; NaN -> theta0."""
+        out = np.empty(self.n_theta)
         project_kernel(np.asarray(theta, dtype=float), self._P[0], out)
         return out
 
@@ -498,16 +589,19 @@ class TwoStepController(ThetaInMemory):
 
     # -- helpers -----------------------------------------------------------------------
     def lyapunov(self, state: VehicleState, ref: ReferenceSample, theta: np.ndarray,
-                 true_inertia, thrust_n: float | None = None) -> float:
-        """V = V2 + V6 ((4.97), (4.110)) at (state, ref, theta) for the true inertia."""
+                 true_inertia, thrust_n: float | None = None, true_force=(0.0, 0.0, 0.0)) -> float:
+        """V = V2 + V6 ((4.97), (4.110)) at (state, ref, theta) for the true inertia; with the
+        force estimate on, plus (F.5) for the true disturbance ``true_force`` (F/m, m/s^2)."""
         o = self.evaluate(state.t_s, state, ref, theta, thrust_n)
+        th = np.asarray(theta, float)
         return float(lyapunov_kernel(o["e1"][0], o["e2"][0], o["q_e"][0], o["omega_e"][0],
-                                     np.asarray(theta, float), self._P[0], np.asarray(true_inertia, float)))
+                                     th, self._P[0], np.asarray(true_inertia, float))
+                     + lyapunov_force_term(o["e1"][0], o["e2"][0], th, self._P[0], np.asarray(true_force, float)))
 
     def _output(self, t_s: float, o: np.ndarray) -> ControlOutput:
         r = o.reshape(())  # 0-d: r[name] is the field itself, a view
         invalid = float(r["invalid_input"])
-        th = r["theta"]
+        th = r["theta"][:self.n_theta]
         internals = {
             "e1": r["e1"],
             "e2": r["e2"],
@@ -524,6 +618,8 @@ class TwoStepController(ThetaInMemory):
             "thrust_floor": float(r["thrust_floor"]),
             "invalid_input": invalid,
         }
+        if self.gains.force:
+            internals["d_hat"] = th[6:9]
         if invalid:
             self.last_invalid_reason = REASONS[int(r["reason"])]
         elif self.true_inertia is not None:
@@ -590,51 +686,72 @@ def _qe_ref(qd, q):
                      d0 * q3 - q0 * d3 - d1 * q2 + d2 * q1])
 
 
-def _omega_alpha_ref(gains, m, g, pd, vd, ad, jd, p, v, q):
-    """omega_alpha of (4.106) as a function of (t via the reference, P, V, Q); complex-safe."""
+def _omega_alpha_ref(gains, m, g, pd, vd, ad, jd, p, v, q, d_hat, flow_force):
+    """omega_alpha of (4.106) as a function of (t via the reference, P, V, Q, d^); complex-safe.
+
+    With the force estimate (gains.force): mu_d of (F.3), e2_bar of (F.8), d^' of (F.9)
+    (unprojected), and the model's V' = mu + ``flow_force`` in mu_d' ((4.131): d^ for the
+    law as implemented, the true F / m for the flow the proof differentiates along).
+    """
     e3 = np.array([0.0, 0.0, 1.0])
     Ge = np.diag(gains.gamma_e2)
     K2 = np.diag(gains.k2)
     e1, e2 = pd - p, vd - v  # (4.9), (4.83)
-    mu_d = ad + np.linalg.solve(Ge, gains.k1 * gains.eps2 * _h_ref(e1, gains.eps1, gains.eps2)
+    h1 = _h_ref(e1, gains.eps1, gains.eps2)
+    mu_d = ad + np.linalg.solve(Ge, gains.k1 * gains.eps2 * h1
                                 + K2 @ _h_ref(e2, gains.eps3, gains.eps4))  # (4.93)
+    e2_bar, d_hat_dot = e2, np.zeros(3)
+    if gains.force:
+        mu_d = mu_d - d_hat  # (F.3)
+        e2_bar = e2 + gains.kappa_d * h1  # (F.8)
+        d_hat_dot = -np.array(gains.gamma_d) * (Ge @ e2_bar)  # (F.9)
     u_t = np.sqrt((mu_d - g * e3) @ (mu_d - g * e3))  # (D.3), no conjugate: analytic
     mu = g * e3 - u_t * _R_ref(q).T @ e3  # (4.2) with T = m u_t (D.2)
-    e2_dot = ad - mu
+    e2_dot = ad - mu - flow_force
     mu_d_dot = jd + np.linalg.solve(Ge, gains.k1 * gains.eps2 * _dh_ref(e1, gains.eps1, gains.eps2) @ e2
-                                    + K2 @ _dh_ref(e2, gains.eps3, gains.eps4) @ e2_dot)  # (4.131)
+                                    + K2 @ _dh_ref(e2, gains.eps3, gains.eps4) @ e2_dot) - d_hat_dot  # (4.131)
     q_d = _att.q_d_thesis(mu_d, g)  # (C.5)
     omega_d = _att.M_matrix(mu_d, g) @ mu_d_dot  # (4.102), (D.14)
     qe = _qe_ref(q_d, q)  # (4.7)
     W = (2.0 * u_t * _kbar_ref(q, qe)).T  # (A.22)
-    omega_alpha = -W @ Ge.T @ e2 - np.diag(gains.kq) @ qe[1:] + omega_d  # (4.106)
-    return omega_alpha, dict(e1=e1, e2=e2, mu_d=mu_d, u_t=u_t, q_d=q_d, q_e=qe, omega_d=omega_d, W=W)
+    omega_alpha = -W @ Ge.T @ e2_bar - np.diag(gains.kq) @ qe[1:] + omega_d  # (4.106)
+    return omega_alpha, dict(e1=e1, e2=e2, mu_d=mu_d, u_t=u_t, q_d=q_d, q_e=qe, omega_d=omega_d, W=W,
+                             d_hat_dot=d_hat_dot)
 
 
 def reference_law(gains: TwoStepGains, mass: float, g: float, state: VehicleState,
-                  ref: ReferenceSample, theta: np.ndarray) -> dict:
+                  ref: ReferenceSample, theta: np.ndarray, true_force=None) -> dict:
     """The two-step law (thesis form: thrust commanded, q_d3 = 0, no limits) in numpy.
 
     omega_alpha' is the derivative of omega_alpha along (1, V, mu, 1/2 Q ⊙ [0, omega]) by
     complex-step differentiation (exact to rounding): each argument x goes to x + i h x'.
+    With the force estimate (theta[6:9] = d^, unprojected) the flow is V' = mu + d^ (the law
+    as implemented); ``true_force`` (F / m) differentiates along V' = mu + F / m instead, the
+    derivatives the proof of docs/force-disturbance.md assumes (an oracle: d is unknown).
     """
     p, v, q, w = state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s
     pd, vd, ad, jd, sd = _ref_arrays(ref)
-    wa, parts = _omega_alpha_ref(gains, mass, g, pd, vd, ad, jd, p, v, q)
+    d_hat = np.asarray(theta[6:9], float) if gains.force else np.zeros(3)
+    flow = d_hat if true_force is None else np.asarray(true_force, float)
+    wa, parts = _omega_alpha_ref(gains, mass, g, pd, vd, ad, jd, p, v, q, d_hat, flow)
     mu = np.array([0.0, 0.0, g]) - parts["u_t"] * _R_ref(q).T @ np.array([0.0, 0.0, 1.0])
     q_dot = 0.5 * np.array([-q[1:] @ w, *(q[0] * w + np.cross(q[1:], w))])  # (4.3)
     hc = 1e-30
+    d_hat_c = d_hat + 1j * hc * parts["d_hat_dot"]
     wa_c, _ = _omega_alpha_ref(gains, mass, g, pd + 1j * hc * vd, vd + 1j * hc * ad, ad + 1j * hc * jd,
-                               jd + 1j * hc * sd, p + 1j * hc * v, v + 1j * hc * mu, q + 1j * hc * q_dot)
+                               jd + 1j * hc * sd, p + 1j * hc * v, v + 1j * hc * (mu + flow), q + 1j * hc * q_dot,
+                               d_hat_c, d_hat_c if true_force is None else flow)
     wa_dot = np.imag(wa_c) / hc
     we = w - wa  # (4.95)
     cross = np.array([w[1] * w[2], w[0] * w[2], w[0] * w[1]])
     half = 0.5 if gains.half_omega_e else 0.0
-    ih, dh = theta[3:], theta[:3]
+    ih, dh = theta[3:6], theta[:3]
     qe = parts["q_e"]
     tau = ih * (-np.array(gains.ku) * we - half * we - qe[1:] + wa_dot - dh * cross)  # (4.122)
     u = tau / ih  # (4.113)
     theta_dot = np.concatenate([we * cross / np.array(gains.gamma),  # (4.115)
                                 -we * u / np.array(gains.lam)])  # (4.119)
+    if gains.force:
+        theta_dot = np.concatenate([theta_dot, parts["d_hat_dot"]])  # (F.9)
     return dict(parts, omega_alpha=wa, omega_alpha_dot=wa_dot, omega_e=we, tau=tau,
                 theta_dot=theta_dot, thrust_n=mass * parts["u_t"])
