@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import hashlib
+import hmac
 import math
 import os
 import select
@@ -196,7 +198,15 @@ class _Transport:
     def read(self) -> bytes:
         raise NotImplementedError
 
-    def write(self, buf: bytes) -> None:
+    def read_from(self) -> list[tuple[object, bytes]]:
+        """What arrived, as (source, bytes): the sender's address for UDP and a TCP server's
+        clients (each parsed on its own, so that one peer's bytes never complete another's
+        frame), None for a transport with a single peer."""
+        data = self.read()
+        return [(None, data)] if data else []
+
+    def write(self, buf: bytes, to=None) -> None:
+        """Send ``buf``; ``to`` (a source from read_from) limits it to that peer."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -227,12 +237,13 @@ class _SocketTransport(_Transport):
         return self.sock.getsockname()
 
 
-def _recv_datagrams(sock: socket.socket, peers: dict | None = None) -> bytes:
-    """Every datagram waiting on ``sock`` (up to _READ_CHUNK bytes); senders into ``peers``.
+def _recv_datagrams(sock: socket.socket) -> list[tuple[tuple[str, int], bytes]]:
+    """Every datagram waiting on ``sock`` (up to _READ_CHUNK bytes) as (sender, data).
     ICMP errors (nobody listening yet) surface as ECONNREFUSED/ECONNRESET on some systems
     and are skipped."""
-    out = bytearray()
-    while len(out) < _READ_CHUNK:
+    out = []
+    n = 0
+    while n < _READ_CHUNK:
         try:
             data, addr = sock.recvfrom(65535)
         except (BlockingIOError, InterruptedError):
@@ -241,10 +252,10 @@ def _recv_datagrams(sock: socket.socket, peers: dict | None = None) -> bytes:
             if e.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
                 continue
             raise
-        if peers is not None:
-            peers[addr] = time.monotonic()
-        out += data
-    return bytes(out)
+        if data:
+            out.append((addr, data))
+            n += len(data)
+    return out
 
 
 def _send_bounded(sock: socket.socket, buf: bytes, max_wait_s: float = 0.05) -> None:
@@ -285,19 +296,29 @@ def _split_host_port(rest: str, url: str) -> tuple[str, int]:
 
 
 class _UdpIn(_SocketTransport):
-    """Bound UDP socket; replies go to every peer heard from (as mavutil's udpin)."""
+    """Bound UDP socket; replies go to every peer that sent us a MAVLink message the link
+    accepted (``add_peer``), not to whoever sent a datagram (as mavutil's udpin does)."""
 
     kind = "udpin"
+    _MAX_PEERS = 16
 
     def __init__(self, host: str, port: int):
         self.sock = _bound_socket(socket.SOCK_DGRAM, host, port)
         self.peers: dict[tuple[str, int], float] = {}
 
     def read(self) -> bytes:
-        return _recv_datagrams(self.sock, self.peers)
+        return b"".join(d for _a, d in _recv_datagrams(self.sock))
 
-    def write(self, buf: bytes) -> None:
-        for addr in list(self.peers):
+    def read_from(self):
+        return _recv_datagrams(self.sock)
+
+    def add_peer(self, addr) -> None:
+        if addr not in self.peers and len(self.peers) >= self._MAX_PEERS:
+            self.peers.pop(min(self.peers, key=self.peers.get))  # the longest silent goes
+        self.peers[addr] = time.monotonic()
+
+    def write(self, buf: bytes, to=None) -> None:
+        for addr in ([to] if to is not None else list(self.peers)):
             try:
                 self.sock.sendto(buf, addr)
             except (BlockingIOError, InterruptedError):
@@ -320,9 +341,12 @@ class _UdpOut(_SocketTransport):
         self.sock.setblocking(False)
 
     def read(self) -> bytes:
-        return _recv_datagrams(self.sock)
+        return b"".join(d for _a, d in _recv_datagrams(self.sock))
 
-    def write(self, buf: bytes) -> None:
+    def read_from(self):
+        return _recv_datagrams(self.sock)  # replies from anyone: the link's lock picks the vehicle
+
+    def write(self, buf: bytes, to=None) -> None:
         try:
             self.sock.sendto(buf, self.dest)
         except (BlockingIOError, InterruptedError):
@@ -377,7 +401,7 @@ class _TcpClient(_SocketTransport):
             out += data
         return bytes(out)
 
-    def write(self, buf: bytes) -> None:
+    def write(self, buf: bytes, to=None) -> None:
         if self.eof:
             return
         try:
@@ -399,6 +423,7 @@ class _TcpServer(_Transport):
         self.listener = _bound_socket(socket.SOCK_STREAM, host, port)
         self.listener.listen(8)
         self.clients: list[socket.socket] = []
+        self._addr: dict[socket.socket, tuple] = {}
         self._next_accept = 0.0
 
     def fileno(self):
@@ -418,15 +443,21 @@ class _TcpServer(_Transport):
             c.setblocking(False)
             c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self.clients.append(c)
+            self._addr[c] = _addr
 
     def read(self) -> bytes:
+        return b"".join(d for _a, d in self.read_from())
+
+    def read_from(self):
         now = time.monotonic()
         if now >= self._next_accept:  # a failed accept() is a syscall: look for newcomers at 50 Hz
             self._next_accept = now + 0.02
             self._accept()
-        out = bytearray()
+        out = []
+        total = 0
         for c in list(self.clients):
-            while len(out) < _READ_CHUNK:
+            got = bytearray()
+            while total + len(got) < _READ_CHUNK:
                 try:
                     data = c.recv(_READ_CHUNK)
                 except (BlockingIOError, InterruptedError):
@@ -434,10 +465,16 @@ class _TcpServer(_Transport):
                 except OSError:
                     data = b""
                 if not data:
+                    if got:
+                        out.append((self._addr.get(c), bytes(got)))
+                        got = bytearray()
                     self._drop(c)
                     break
-                out += data
-        return bytes(out)
+                got += data
+            if got:
+                out.append((self._addr.get(c), bytes(got)))
+                total += len(got)
+        return out
 
     def _drop(self, c) -> None:
         try:
@@ -445,9 +482,12 @@ class _TcpServer(_Transport):
         finally:
             if c in self.clients:
                 self.clients.remove(c)
+            self._addr.pop(c, None)
 
-    def write(self, buf: bytes) -> None:
+    def write(self, buf: bytes, to=None) -> None:
         for c in list(self.clients):
+            if to is not None and self._addr.get(c) != to:
+                continue
             try:
                 _send_bounded(c, buf)  # a slow client loses this packet; the others do not wait long
             except OSError:
@@ -492,7 +532,7 @@ class _Serial(_Transport):
         except Exception:
             return b""
 
-    def write(self, buf: bytes) -> None:
+    def write(self, buf: bytes, to=None) -> None:
         try:
             self.port.write(buf)
         except Exception:
@@ -556,6 +596,9 @@ class _Waiter:
         self.msg = None
 
 
+_REJECT_SAMPLES = 8  # the first few rejected frames are described in the summary
+
+
 @dataclass
 class LinkStats:
     rx_messages: int = 0
@@ -564,6 +607,77 @@ class LinkStats:
     backlog_dropped: int = 0
     heartbeats_sent: int = 0
     rx_by_type: dict[str, int] = field(default_factory=dict)
+    rx_signed: int = 0  # accepted frames whose signature we checked
+    # frames dropped by kind: "unsigned" and "bad_signature" / "replayed" (signing on),
+    # "other_source" (after the lock: not the vehicle's address or system/component id)
+    rejected: dict[str, int] = field(default_factory=dict)
+    rejected_by_type: dict[str, int] = field(default_factory=dict)
+    rejected_first: list[dict] = field(default_factory=list)
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def note_rejected(self, kind: str, source, sysid: int, compid: int, msg_name: str) -> None:
+        self.rejected[kind] = self.rejected.get(kind, 0) + 1
+        if msg_name in self.rejected_by_type or len(self.rejected_by_type) < 64:
+            self.rejected_by_type[msg_name] = self.rejected_by_type.get(msg_name, 0) + 1
+        if len(self.rejected_first) < _REJECT_SAMPLES:
+            self.rejected_first.append({"kind": kind, "source": _source_str(source), "system_id": sysid,
+                                        "component_id": compid, "message": msg_name})
+
+
+def _source_str(source) -> str | None:
+    if source is None:
+        return None
+    if isinstance(source, tuple) and len(source) >= 2:
+        return f"{source[0]}:{source[1]}"
+    return str(source)
+
+
+def _frame_header(data: bytes) -> tuple[bool, int, int, int]:
+    """(signed, system id, component id, message id) from a raw frame's header (0s if short)."""
+    if len(data) >= 10 and data[0] == mavlink.PROTOCOL_MARKER_V2:
+        return bool(data[2] & mavlink.MAVLINK_IFLAG_SIGNED), data[5], data[6], data[7] | data[8] << 8 | data[9] << 16
+    if len(data) >= 6 and data[0] == mavlink.PROTOCOL_MARKER_V1:
+        return False, data[3], data[4], data[5]
+    return False, 0, 0, -1
+
+
+def _msg_name(msg_id: int) -> str:
+    t = mavlink.mavlink_map.get(msg_id)
+    return t.msgname if t is not None else f"MSG({msg_id})"
+
+
+_NEW_STREAM_WINDOW = 60 * 100 * 1000  # a new stream may start at most 1 min (10 us units) behind our clock
+
+
+class _Codec(mavlink.MAVLink):
+    """pymavlink's codec, checking a signature the way the MAVLink C library does
+    (mavlink_signature_check): the signature first, then the stream's timestamp. pymavlink
+    records a stream's timestamp before it compares the signature, so one forged frame with
+    a far-future timestamp would make every genuine frame of that stream look replayed."""
+
+    sig_failure = ""
+
+    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
+        s = self.signing
+        h = hashlib.sha256()
+        h.update(s.secret_key)
+        h.update(msgbuf[:-6])
+        if not hmac.compare_digest(h.digest()[:6], bytes(msgbuf[-6:])):
+            self.sig_failure = "bad_signature"
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        ts = tlow + (thigh << 32)
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = s.stream_timestamps.get(stream)
+        if (ts <= last) if last is not None else (ts + _NEW_STREAM_WINDOW < s.timestamp):
+            self.sig_failure = "replayed"
+            return False
+        s.stream_timestamps[stream] = ts
+        s.timestamp = max(s.timestamp, ts)
+        return True
 
 
 class Link:
@@ -572,22 +686,47 @@ class Link:
     ``heartbeat_hz`` > 0 sends our HEARTBEAT (``heartbeat_type``/``heartbeat_autopilot``,
     default onboard controller / MAV_AUTOPILOT_INVALID) whenever one is due; the embedded
     vehicle passes 0 and sends its own.
+
+    Who is believed:
+
+    - ``lock_vehicle`` (a client's link): the first vehicle HEARTBEAT the link accepts locks it
+      onto that sender: its address (UDP sender, TCP client; a serial port or TCP connection
+      has one peer) and its system and component id. From then on only the locked sender's
+      messages are handed out, everything else is dropped and counted
+      (``stats.rejected["other_source"]``), and on UDP/TCP-server transports we send only to
+      it. The lock lasts as long as the link. Without signing the first vehicle heard wins:
+      a forger there first would be locked onto, which is what signing is for.
+    - ``signing`` (``link.signing.Signing``): every frame we send is signed; a frame in is
+      believed only with a correct signature on a fresh timestamp, or unsigned if its message
+      id is in ``signing.accept_unsigned``; the rest are dropped and counted as "unsigned",
+      "bad_signature" or "replayed". Dropped frames are not written to the tlog (replay sees
+      what the session saw).
+
+    Each source (UDP sender, TCP client) has its own parser, so a stranger's bytes can never
+    complete or corrupt the vehicle's frames.
     """
+
+    _MAX_SOURCES = 16
 
     def __init__(self, transport: _Transport, url: str, source_system: int = 255,
                  source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, tlog_path: str | Path | None = None,
                  heartbeat_hz: float = 1.0,
                  heartbeat_type: int = mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
                  heartbeat_autopilot: int = mavlink.MAV_AUTOPILOT_INVALID,
-                 backlog_max: int = 20000):
+                 backlog_max: int = 20000, signing=None, lock_vehicle: bool = True):
         if not 1 <= int(source_system) <= 255:
             raise LinkError(f"source_system must be 1..255, got {source_system}")
         if not 0 <= int(source_component) <= 255:
             raise LinkError(f"source_component must be 0..255, got {source_component}")
         self.url = url
         self._t = transport
-        self.mav = mavlink.MAVLink(None, srcSystem=int(source_system), srcComponent=int(source_component))
+        self.mav = _Codec(None, srcSystem=int(source_system), srcComponent=int(source_component))
         self.mav.robust_parsing = True
+        self._parsers: dict = {None: self.mav}  # source -> codec; all share self.mav.signing
+        self.lock_vehicle = bool(lock_vehicle)
+        self.locked: tuple | None = None  # (source, system id, component id) of the vehicle
+        self._dest = None  # where we send once locked (None: every peer)
+        self.signing = None
         self.source_system = int(source_system)
         self.source_component = int(source_component)
         self.tlog: TlogWriter | None = TlogWriter(tlog_path) if tlog_path is not None else None
@@ -604,6 +743,8 @@ class Link:
         self.target_component = 0
         self.last_heartbeat_rx_s: float | None = None
         self._closed = False
+        if signing is not None:
+            self.set_signing(signing)
 
     # -- basic I/O --------------------------------------------------------------------
     def fileno(self) -> int | None:
@@ -622,38 +763,122 @@ class Link:
     def closed(self) -> bool:
         return self._closed
 
+    # -- signing ---------------------------------------------------------------------
+    def set_signing(self, signing) -> None:
+        """Sign from now on with ``signing`` (a ``link.signing.Signing``), or stop (None).
+        Our clock never runs back: it starts at the later of ``signing.initial_timestamp``
+        (default now) and where it was."""
+        from sitl_ctl.link.signing import signing_timestamp
+
+        st = self.mav.signing
+        if signing is None:
+            self.signing = None
+            st.secret_key, st.sign_outgoing, st.allow_unsigned_callback = None, False, None
+            return
+        if self.signing is None or signing.key != self.signing.key:
+            st.stream_timestamps.clear()  # streams of another key say nothing about this one
+        self.signing = signing
+        allowed = frozenset(signing.accept_unsigned)
+        st.secret_key = bytes(signing.key)
+        st.sign_outgoing = True
+        st.link_id = int(signing.link_id)
+        st.allow_unsigned_callback = lambda _mav, msg_id: msg_id in allowed
+        t0 = signing_timestamp() if signing.initial_timestamp is None else int(signing.initial_timestamp)
+        st.timestamp = max(st.timestamp, t0)
+
+    def security_summary(self) -> dict:
+        """What the session summary says of this link: signing, the vehicle it locked onto,
+        and what it dropped."""
+        st = self.stats
+        lk = self.locked
+        return {
+            "signing": self.signing.to_json() if self.signing is not None else None,
+            "locked_on": None if lk is None else {"source": _source_str(lk[0]) or self.url,
+                                                  "system_id": lk[1], "component_id": lk[2]},
+            "rx_messages": st.rx_messages, "rx_signed": st.rx_signed, "rx_bad": st.rx_bad,
+            "rejected": dict(st.rejected), "rejected_total": st.rejected_total,
+            "rejected_by_type": dict(st.rejected_by_type), "rejected_first": list(st.rejected_first),
+        }
+
+    # -- parsing -----------------------------------------------------------------------
+    def _parser(self, source):
+        p = self._parsers.get(source)
+        if p is None:
+            if len(self._parsers) > self._MAX_SOURCES:  # a flood of senders: forget the oldest stranger
+                for k in list(self._parsers):
+                    if k is not None and (self.locked is None or k != self.locked[0]):
+                        del self._parsers[k]
+                        break
+            p = _Codec(None, srcSystem=self.source_system, srcComponent=self.source_component)
+            p.robust_parsing = True
+            p.signing = self.mav.signing
+            self._parsers[source] = p
+        return p
+
+    def _parse(self, p, data: bytes) -> list:
+        try:
+            return p.parse_buffer(data) or []
+        except Exception:  # robust_parsing turns most errors into BAD_DATA; this is the rest
+            self.stats.rx_bad += 1
+            return []
+
     def _read_parse(self) -> list[tuple[float, object]]:
         if self._closed:
             return []
-        data = self._t.read()
-        if not data:
-            msgs = self._drain_parser()
+        chunks = self._t.read_from()
+        batches = []
+        if not chunks:
+            for source, p in list(self._parsers.items()):
+                msgs = self._drain_parser(p)
+                if msgs:
+                    batches.append((source, p, msgs))
         else:
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except Exception:  # robust_parsing turns most errors into BAD_DATA; this is the rest
-                self.stats.rx_bad += 1
-                msgs = []
-        if not msgs:
+            for source, data in chunks:
+                p = self._parser(source)
+                msgs = self._parse(p, data)
+                if msgs:
+                    batches.append((source, p, msgs))
+        if not batches:
             return []
         t_rx = time.monotonic()
         t_wall = time.time()
         out = []
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                self.stats.rx_bad += 1
-                continue
-            if self.tlog is not None:
-                self.tlog.write(m.get_msgbuf(), t_wall)
-            self._on_message(m, t_rx)
-            out.append((t_rx, m))
+        add_peer = getattr(self._t, "add_peer", None)
+        for source, p, msgs in batches:
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    self._count_bad(source, p, m)
+                    continue
+                lk = self.locked
+                if lk is not None and ((source is not None and source != lk[0]) or m.get_srcSystem() != lk[1]
+                                       or m.get_srcComponent() != lk[2]):
+                    self.stats.note_rejected("other_source", source, m.get_srcSystem(), m.get_srcComponent(),
+                                             m.get_type())
+                    continue
+                if m.get_signed():
+                    self.stats.rx_signed += 1
+                if add_peer is not None and source is not None:
+                    add_peer(source)
+                if self.tlog is not None:
+                    self.tlog.write(m.get_msgbuf(), t_wall)
+                self._on_message(m, t_rx, source)
+                out.append((t_rx, m))
         return out
 
-    def _drain_parser(self) -> list:
+    def _count_bad(self, source, p, m) -> None:
+        if getattr(m, "reason", "") != "Invalid signature":  # pymavlink's words for a refused frame
+            self.stats.rx_bad += 1
+            return
+        signed, sysid, compid, msg_id = _frame_header(bytes(m.data))
+        kind = (p.sig_failure or "bad_signature") if signed else "unsigned"
+        p.sig_failure = ""
+        self.stats.note_rejected(kind, source, sysid, compid, _msg_name(msg_id))
+
+    def _drain_parser(self, p) -> list:
         out = []
         while True:
             try:
-                m = self.mav.parse_char(b"")
+                m = p.parse_char(b"")
             except Exception:
                 self.stats.rx_bad += 1
                 break
@@ -662,13 +887,16 @@ class Link:
             out.append(m)
         return out
 
-    def _on_message(self, m, t_rx: float) -> None:
+    def _on_message(self, m, t_rx: float, source=None) -> None:
         st = self.stats
         st.rx_messages += 1
         mtype = m.get_type()
         st.rx_by_type[mtype] = st.rx_by_type.get(mtype, 0) + 1
         if mtype == "HEARTBEAT" and is_vehicle_heartbeat(m):
             if self.target_system in (0, m.get_srcSystem()):
+                if self.locked is None and self.lock_vehicle:
+                    self.locked = (source, m.get_srcSystem(), m.get_srcComponent())
+                    self._dest = source
                 self.vehicle = vehicle_info_from_heartbeat(m, t_rx)
                 self.target_system = m.get_srcSystem()
                 self.target_component = m.get_srcComponent()
@@ -699,7 +927,7 @@ class Link:
             raise LinkError("send on a closed link")
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
-        self._t.write(buf)
+        self._t.write(buf, self._dest)
         self.stats.tx_messages += 1
         if self.tlog is not None:
             self.tlog.write(buf, t_wall_s)
@@ -716,9 +944,9 @@ class Link:
             self.mav.seq = (self.mav.seq + 1) % 256
         if isinstance(self._t, (_UdpIn, _UdpOut)):
             for b in bufs:  # one packet per datagram, as MAVLink peers expect
-                self._t.write(b)
+                self._t.write(b, self._dest)
         else:
-            self._t.write(b"".join(bufs))
+            self._t.write(b"".join(bufs), self._dest)
         self.stats.tx_messages += len(bufs)
         if self.tlog is not None:
             t = time.time() if t_wall_s is None else t_wall_s

@@ -993,7 +993,7 @@ class VehicleServer:
         warm_kernels(cfg)
         self.link: Link = open_link(cfg.listen, source_system=cfg.system_id,
                                     source_component=mavlink.MAV_COMP_ID_AUTOPILOT1,
-                                    tlog_path=cfg.tlog_path, heartbeat_hz=0.0)
+                                    tlog_path=cfg.tlog_path, heartbeat_hz=0.0, lock_vehicle=False)
         self.max_sim_s = max_sim_s
         self._stop = threading.Event()
 
