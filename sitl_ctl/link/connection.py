@@ -800,6 +800,17 @@ class Link:
             "rejected_by_type": dict(st.rejected_by_type), "rejected_first": list(st.rejected_first),
         }
 
+    def silence_hint(self) -> str:
+        """Why no vehicle was heard, when frames were dropped: '' if none were."""
+        rej = self.stats.rejected
+        if not rej:
+            return ""
+        kinds = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in sorted(rej.items()))
+        if self.signing is not None and (rej.get("unsigned") or rej.get("bad_signature") or rej.get("replayed")):
+            return (f" (dropped {kinds}: is the vehicle signing with key {self.signing.fingerprint}? "
+                    "provision it with --signing-setup)")
+        return f" (dropped {kinds})"
+
     # -- parsing -----------------------------------------------------------------------
     def _parser(self, source):
         p = self._parsers.get(source)
@@ -1071,7 +1082,7 @@ class Link:
         m = self.wait_for(lambda m: is_vehicle_heartbeat(m) and self.target_system in (0, m.get_srcSystem()),
                           timeout_s)
         if m is None:
-            raise LinkTimeout(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
+            raise LinkTimeout(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s{self.silence_hint()}")
         return self.vehicle
 
     async def wait_heartbeat_async(self, timeout_s: float = 10.0) -> VehicleInfo:
@@ -1080,7 +1091,7 @@ class Link:
         m = await self.wait_for_async(
             lambda m: is_vehicle_heartbeat(m) and self.target_system in (0, m.get_srcSystem()), timeout_s)
         if m is None:
-            raise LinkTimeout(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s")
+            raise LinkTimeout(f"no vehicle heartbeat on {self.url} within {timeout_s:g} s{self.silence_hint()}")
         return self.vehicle
 
     # -- commands -------------------------------------------------------------------------

@@ -158,3 +158,51 @@ def setup_signing_message(target_system: int, target_component: int, key: bytes 
     key = _check_key(bytes(key), "SETUP_SIGNING")
     ts = signing_timestamp() if initial_timestamp is None else int(initial_timestamp)
     return mavlink.MAVLink_setup_signing_message(int(target_system), int(target_component), list(key), ts)
+
+
+def provision(url: str, key: bytes, source_system: int = 255, timeout_s: float = 10.0,
+              notice=None, connect_timeout_s: float = 10.0) -> dict:
+    """Put ``key`` on the vehicle at ``url`` with SETUP_SIGNING, as MAVProxy's ``signing
+    setup`` does, and check that it took: the vehicle's frames must then carry a correct
+    signature. Returns what was done (``key_id``, ``timestamp``: the last signing time used,
+    for the next link to start after it); raises ValueError with the reason when it did not
+    take. ArduPilot takes SETUP_SIGNING only disarmed, and, once it signs, only signed with
+    its current key or unsigned on SERIAL0 (USB; TCP 5760 in SITL)."""
+    from sitl_ctl.link.connection import open_link
+
+    say = notice or (lambda _text: None)
+    signing = Signing(key)
+    with open_link(url, source_system=source_system, connect_timeout_s=connect_timeout_s) as link:
+        info = link.wait_heartbeat(timeout_s)
+        if info.armed:
+            raise ValueError(f"--signing-setup: the vehicle is armed ({info.describe()}); ArduPilot takes a "
+                             "signing key only disarmed: provision it on the ground")
+        t0 = signing_timestamp()
+        # our clock starts where the vehicle's will (a minute past t0), so our next frames are
+        # not older than its own when it checks them
+        link.set_signing(Signing(key, initial_timestamp=t0 + KEY_LOAD_ADVANCE))
+        say(f"signing: SETUP_SIGNING to {info.describe()} (key {signing.fingerprint})")
+        msg = setup_signing_message(link.target_system, link.target_component or 1, key, t0)
+        tsys, tcomp = link.target_system, link.target_component
+        seen = None
+        deadline_s = min(timeout_s, 5.0)
+        for _attempt in range(3):  # SETUP_SIGNING has no ACK: resend until signed frames come back
+            link.send(msg)
+            seen = link.wait_for(lambda m: m.get_signed() and m.get_srcSystem() == tsys
+                                 and m.get_srcComponent() == tcomp, deadline_s / 3)
+            if seen is not None:
+                break
+        if seen is None:
+            rej = dict(link.stats.rejected)
+            if rej.get("bad_signature") or rej.get("replayed"):
+                why = ("its frames are signed with another key: provision over SERIAL0/USB (TCP 5760 in SITL), "
+                       "or sign with its current key")
+            elif rej.get("unsigned"):
+                why = "it still sends unsigned frames: it did not take the key (does it implement signing?)"
+            else:
+                why = "nothing came back from it"
+            raise ValueError(f"--signing-setup: the vehicle did not take the key within {deadline_s:g} s: {why} "
+                             f"(dropped {rej or 'nothing'})")
+        ts = int(link.mav.signing.timestamp)
+    say(f"signing: the vehicle signs with key {signing.fingerprint}")
+    return {"key_id": signing.fingerprint, "timestamp": ts, "url": url}

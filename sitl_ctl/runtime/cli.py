@@ -24,6 +24,12 @@ from sitl_ctl.runtime.outputs import OutputMode
 DEFAULT_CONTROLLER = _DEFAULT_KIND.value
 
 
+class NotStarted(click.ClickException):
+    """The session could not start (exit 3, as a refused preflight)."""
+
+    exit_code = 3
+
+
 def _status_sink(text: str) -> None:
     """The live status line (~2 Hz): rewritten in place on a terminal, a line each otherwise."""
     sys.stderr.write("\r\x1b[2K" + text if sys.stderr.isatty() else text + "\n")
@@ -82,6 +88,15 @@ def print_summary(d: dict, err: bool = False) -> None:
     if ld:
         lines.append(f"  landing: LAND, {'disarmed after %.1f s' % ld['land_s'] if ld.get('disarmed') else 'not disarmed'}"
                      f"{' (' + ld['note'] + ')' if ld.get('note') else ''}")
+    lk = d.get("link") or {}
+    if lk:
+        sg, lo, rej = lk.get("signing"), lk.get("locked_on"), lk.get("rejected") or {}
+        lines.append(
+            f"  link: {'signed (key ' + sg['key_id'] + ')' if sg else 'unsigned'}"
+            f"{', ' + str(lk.get('rx_signed', 0)) + ' signed frames in' if sg else ''}; "
+            + (f"locked on {lo['source']} sysid {lo['system_id']} comp {lo['component_id']}; " if lo else "")
+            + (f"dropped {lk.get('rejected_total', 0)}: "
+               + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in sorted(rej.items())) if rej else "dropped none"))
     if d.get("preflight", {}).get("px4_offboard"):
         lines.insert(2, f"  px4: {d['preflight']['px4_offboard']}")
     click.echo("\n".join(lines), err=err)
@@ -91,8 +106,13 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
             sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
             props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, overwrite=False, realtime=False,
-            trajectory_kw=None, pilot_sticks=None, altitude=None, takeoff_m=None, land=False) -> dict:
-    """Run one session and return the JSON summary (the ``fly`` command's engine)."""
+            trajectory_kw=None, pilot_sticks=None, altitude=None, takeoff_m=None, land=False,
+            signing_key=None, signing_setup=False) -> dict:
+    """Run one session and return the JSON summary (the ``fly`` command's engine).
+
+    ``signing_key`` (32 bytes): MAVLink 2 signing on the session's link; the embedded
+    vehicle is started with the same key, an autopilot must hold it already or be given it
+    first with ``signing_setup`` (SETUP_SIGNING, link/signing.py ``provision``)."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
     from sitl_ctl.runtime.session import Session, SessionOptions
 
@@ -116,6 +136,11 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
             raise click.BadParameter("a takeoff ends in GUIDED: the session must switch to the output's mode",
                                      param_hint="--no-set-mode")
         set_mode = True
+    if signing_setup and signing_key is None:
+        raise click.BadParameter("needs the key: --signing-key or --signing-passphrase", param_hint="--signing-setup")
+    if signing_setup and connect is None:
+        raise click.BadParameter("the embedded vehicle is started with the key; --signing-setup provisions an "
+                                 "autopilot (--connect)", param_hint="--signing-setup")
     if pilot_sticks is not None and connect is not None:
         raise click.BadParameter("a scripted pilot flies the embedded vehicle only (no --connect)",
                                  param_hint="--pilot-sticks")
@@ -143,15 +168,27 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
                           OutputMode.MOTORS: "STABILIZE"}[mode]
             embedded = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", lockstep=lockstep, rate_hz=rate_hz,
                                                      start_mode=start_mode, seed=vehicle_seed,
-                                                     pilot_sticks=pilot_sticks)).start(notice=notice)
+                                                     pilot_sticks=pilot_sticks,
+                                                     signing_key=signing_key)).start(notice=notice)
             connect = embedded.url
             engage_now = True if engage_now is None else engage_now
             set_mode = True if set_mode is None else set_mode
+        signing = None
+        if signing_key is not None:
+            from sitl_ctl.link.signing import Signing, provision
+
+            t0 = None
+            if signing_setup:
+                try:
+                    t0 = provision(connect, signing_key, source_system=sysid, notice=notice)["timestamp"] + 1
+                except (ValueError, OSError) as exc:  # no vehicle, armed, or it did not take the key
+                    raise NotStarted(str(exc)) from None
+            signing = Signing(signing_key, initial_timestamp=t0)
         opts = SessionOptions(url=connect, pipeline=cfg, duration_s=duration_s, log_dir=log_dir, sysid=sysid,
                               engage_now=bool(engage_now), engage_channel=engage_channel, stale_s=stale_s,
                               max_error_m=max_error_m, set_mode=bool(set_mode), props_off_confirmed=props_off,
                               status=status, notice=notice, realtime=realtime, overwrite=overwrite, motors_handover=(mode is OutputMode.MOTORS and embedded is not None),
-                              takeoff_m=takeoff_m, land=land)
+                              takeoff_m=takeoff_m, land=land, signing=signing)
         if mode is OutputMode.RATES and embedded is not None:
             _set_guid_options(connect)
         result = asyncio.run(Session(opts).run())
@@ -226,11 +263,19 @@ def _set_guid_options(url: str) -> None:
                    "angles: waits in GUIDED until the throttle is centred (ALT_HOLD holds there).")
 @click.option("--land", is_flag=True,
               help="At the end (whatever ends the session, after the release): LAND and wait for the disarm.")
+@click.option("--signing-key", default=None, metavar="FILE|HEX",
+              help="MAVLink 2 signing: a 32-byte key (a file of 32 raw bytes or 64 hex digits, or the hex). Every "
+                   "frame we send is signed; vehicle frames unsigned or wrongly signed are dropped and counted.")
+@click.option("--signing-passphrase", default=None, metavar="TEXT",
+              help="The signing key as SHA-256 of this ASCII passphrase, as MAVProxy's 'signing setup TEXT'.")
+@click.option("--signing-setup", is_flag=True,
+              help="First put the key on the vehicle with SETUP_SIGNING (ArduPilot: disarmed; once it signs, "
+                   "only over SERIAL0/USB or signed with its current key) and check that it signs with it.")
 @click.option("--i-confirm-props-off", "props_off", is_flag=True,
               help="Required for --output motors against anything but the embedded vehicle.")
 def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s,
         log_dir, overwrite, json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m,
-        estimator, set_mode, realtime, takeoff_m, land, props_off):
+        estimator, set_mode, realtime, takeoff_m, land, signing_key, signing_passphrase, signing_setup, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
     position from where the vehicle is at engage; the pilot keeps the throttle.
 
@@ -259,6 +304,12 @@ def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_
 
     check_file(json_path, "--json")
     check_dir(log_dir, "--log-dir")
+    from sitl_ctl.link.signing import key_from_options
+
+    try:
+        key = key_from_options(signing_key, signing_passphrase)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
     if trajectory is None:
         from sitl_ctl.control.trajectory_spec import parse_trajectory
 
@@ -280,7 +331,7 @@ def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_
                     stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
                     set_mode=set_mode, status=_status_sink, notice=_notice_sink, realtime=realtime,
                     trajectory_kw=trajectory_kw, pilot_sticks=pilot_sticks, overwrite=overwrite, altitude=altitude,
-                    takeoff_m=takeoff_m, land=land)
+                    takeoff_m=takeoff_m, land=land, signing_key=key, signing_setup=signing_setup)
     except (ValueError, OSError) as exc:
         raise BadInput(str(exc)) from None
     if sys.stderr.isatty():

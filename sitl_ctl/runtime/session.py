@@ -188,6 +188,7 @@ class SessionOptions:
     ready_timeout_s: float = 60.0  # takeoff: wait this long for the EKF position and a 3D fix
     land: bool = False  # at the end, after the release: LAND, and wait for the disarm
     land_timeout_s: float = 120.0
+    signing: Any = None  # link.signing.Signing: our frames signed, only the vehicle's signed ones believed
 
 
 @dataclass
@@ -205,6 +206,7 @@ class SessionResult:
     config: dict
     preflight: dict = field(default_factory=dict)
     landing: dict = field(default_factory=dict)
+    link: dict = field(default_factory=dict)  # signing, the vehicle locked onto, frames dropped
 
     def to_json(self) -> dict:
         p = self.config
@@ -214,7 +216,7 @@ class SessionResult:
         d.update({"loop": self.loop, "end_reason": self.end_reason, "end_detail": self.detail, "tlog": self.tlog,
                   "controller_log": self.controller_log, "log_dir": self.log_dir, "ticks": self.ticks,
                   "releases_sent": self.releases_sent, "vehicle": self.vehicle, "preflight": self.preflight,
-                  "landing": self.landing})
+                  "landing": self.landing, "link": self.link})
         return d
 
 
@@ -331,7 +333,8 @@ class Session:
             return self._link_factory(self.tlog_path)
         from sitl_ctl.link.connection import open_link
 
-        return open_link(self.opts.url, source_system=self.opts.sysid, tlog_path=self.tlog_path)
+        return open_link(self.opts.url, source_system=self.opts.sysid, tlog_path=self.tlog_path,
+                         signing=self.opts.signing)
 
     def stop(self, reason: EndReason, detail: str = "") -> None:
         """Ask the session to end (first reason wins)."""
@@ -748,7 +751,7 @@ class Session:
                     # the vehicle is paused until we speak: step it while waiting
                     await self._pace(10.0, lambda: self.link.vehicle is not None)
                     if self.link.vehicle is None:
-                        raise PreflightError("no vehicle heartbeat within 10 s")
+                        raise PreflightError("no vehicle heartbeat within 10 s" + self.link.silence_hint())
                 else:
                     await self.link.wait_heartbeat_async(10.0)
                 self.phase = Phase.PREFLIGHT
@@ -1042,7 +1045,8 @@ class Session:
         path = self.log_dir / "session.json"
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text(json.dumps({"pipeline": self.cfg.to_dict(), "end_reason": end_reason, "detail": detail,
-                                   "loop": loop_summary, "preflight": self.preflight, "landing": self.landing},
+                                   "loop": loop_summary, "preflight": self.preflight, "landing": self.landing,
+                                   "link": self.link.security_summary() if self.link is not None else {}},
                                    indent=2, default=str))
         os.replace(tmp, path)
 
@@ -1079,4 +1083,5 @@ class Session:
         veh = self.link.vehicle.describe() if self.link is not None and self.link.vehicle is not None else ""
         return SessionResult(reason.value, self.detail, loop_summary, tracking, str(self.tlog_path),
                              str(self.runlog_path), str(self.log_dir), self.ticks, self.releases_sent, veh,
-                             self.cfg.to_dict(), self.preflight, self.landing)
+                             self.cfg.to_dict(), self.preflight, self.landing,
+                             self.link.security_summary() if self.link is not None else {})

@@ -98,7 +98,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -122,6 +122,7 @@ __all__ = ["VehicleConfig", "VehicleSim", "VehicleServer", "EmbeddedVehicle", "d
            "client_url_for", "SUPPORTED_MODES"]
 
 DEFAULT_LISTEN = "tcpin:127.0.0.1:5760"
+SIGNING_KEY_ENV = "SITL_CTL_VEHICLE_SIGNING_KEY"  # hex key for a vehicle subprocess (`sitl-ctl vehicle`)
 SUPPORTED_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED_NOGPS": 20}
 _GRAVITY_MSS = 9.80665  # ArduPilot GRAVITY_MSS (the g of milli-g on the wire)
 _N_RC = 16  # ArduPilot NUM_RC_CHANNELS
@@ -149,6 +150,8 @@ class VehicleConfig:
     tlog_path: str | None = None  # the vehicle's own tlog (optional)
     home: tuple[float, float, float] | None = None  # (lat, lon, alt); None = sensor defaults
     pilot_sticks: str | None = None  # scripted stick profile, sim time (sim/pilot.py parse_stick_profile)
+    # a signing key already provisioned (as one stored by SETUP_SIGNING); None: signing off
+    signing_key: bytes | None = field(default=None, repr=False)
 
     def __post_init__(self):
         parse_url(self.listen)  # raises LinkError with a clear message
@@ -171,6 +174,10 @@ class VehicleConfig:
         if self.sched_loop_rate_hz is not None and not (50.0 <= self.sched_loop_rate_hz <= 10000.0):
             raise ValueError(f"sched_loop_rate_hz must be in [50, 10000], got {self.sched_loop_rate_hz}")
         parse_stick_profile(self.pilot_sticks)  # raises ValueError naming the bad segment
+        if self.signing_key is not None:
+            from sitl_ctl.link.signing import Signing
+
+            Signing(bytes(self.signing_key))  # raises ValueError: 32 bytes, not all zero
 
 
 def client_url_for(listen: str, port: int | None = None) -> str:
@@ -185,7 +192,9 @@ def client_url_for(listen: str, port: int | None = None) -> str:
         return f"tcp:{host}:{p}"
     if kind == "udpin":
         return f"udpout:{host}:{p}"
-    raise LinkError(f"the embedded vehicle listens with tcpin: or udpin:, not {listen!r}")
+    if kind == "udpout":  # the vehicle sends to a client listening there (PX4's 14540 style)
+        return f"udpin:{args[0]}:{args[1]}"
+    raise LinkError(f"the embedded vehicle listens with tcpin: or udpin: (or sends with udpout:), not {listen!r}")
 
 
 def default_params(vehicle: VehicleParams, cfg: VehicleConfig) -> dict[str, list]:
@@ -343,7 +352,10 @@ class VehicleSim:
         self._outbox: list = []
         self._engage_pending = cfg.engage_at_s is not None
         self.ticks = 0
-        self.stats = {"rc_override_rejected_sysid": 0, "resyncs": 0, "physics_steps": 0, "ticks": 0}
+        self.stats = {"rc_override_rejected_sysid": 0, "resyncs": 0, "physics_steps": 0, "ticks": 0,
+                      "setup_signing": 0, "setup_signing_refused_armed": 0}
+        # a SETUP_SIGNING taken and not yet applied by the link: (key or None = off, timestamp)
+        self.signing_request: tuple[bytes | None, int] | None = None
         self._set_yaw_target_from_state()
         self._sample_sensors()
 
@@ -456,6 +468,25 @@ class VehicleSim:
 
     def _on_heartbeat(self, m) -> None:
         pass
+
+    def _on_setup_signing(self, m) -> None:
+        """GCS_MAVLINK::handle_setup_signing (GCS_Signing.cpp): refused while armed; an
+        all-zero key with timestamp 0 turns signing off; else the key is stored and loaded at
+        once, the clock starting a minute past the given timestamp (load_signing_key)."""
+        from sitl_ctl.link.signing import KEY_LOAD_ADVANCE
+
+        if self.armed:
+            self.stats["setup_signing_refused_armed"] += 1
+            self._emit(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING,
+                                                          b"ERROR: Won't setup signing when armed"))
+            return
+        key = bytes(bytearray(m.secret_key))
+        ts = int(m.initial_timestamp)
+        self.stats["setup_signing"] += 1
+        if ts == 0 and not any(key):
+            self.signing_request = (None, 0)
+        else:
+            self.signing_request = (key, ts + KEY_LOAD_ADVANCE)
 
     def _on_named_value_int(self, m) -> None:
         name = m.name.decode() if isinstance(m.name, bytes) else m.name
@@ -993,12 +1024,27 @@ class VehicleServer:
         warm_kernels(cfg)
         self.link: Link = open_link(cfg.listen, source_system=cfg.system_id,
                                     source_component=mavlink.MAV_COMP_ID_AUTOPILOT1,
-                                    tlog_path=cfg.tlog_path, heartbeat_hz=0.0, lock_vehicle=False)
+                                    tlog_path=cfg.tlog_path, heartbeat_hz=0.0, lock_vehicle=False,
+                                    signing=self._signing(cfg.signing_key))
         self.max_sim_s = max_sim_s
         self._stop = threading.Event()
 
+    @staticmethod
+    def _signing(key: bytes | None, initial_timestamp: int | None = None):
+        """ArduPilot's signing on every link: outgoing signed, unsigned taken only for its
+        accept list. The one port here is a telemetry port, not SERIAL0: no USB exemption."""
+        if key is None:
+            return None
+        from sitl_ctl.link.signing import ACCEPT_UNSIGNED_ARDUPILOT, Signing
+
+        return Signing(bytes(key), link_id=0, initial_timestamp=initial_timestamp,
+                       accept_unsigned=ACCEPT_UNSIGNED_ARDUPILOT)
+
     @property
     def port(self) -> int:
+        kind, args = parse_url(self.cfg.listen)
+        if kind == "udpout":
+            return int(args[1])  # where we send (the client listens there), not our own port
         return int(self.link.local_address[1])
 
     @property
@@ -1037,6 +1083,11 @@ class VehicleServer:
             time.sleep(timeout)
 
     def _flush(self) -> None:
+        req = self.sim.signing_request
+        if req is not None:  # a SETUP_SIGNING taken: active at once, for what follows too
+            self.sim.signing_request = None
+            key, ts = req
+            self.link.set_signing(None if key is None else self._signing(key, ts))
         out = self.sim.take_outbox()
         if out:
             self.link.send_many(out)
@@ -1163,8 +1214,11 @@ class EmbeddedVehicle:
             argv += ["--duration", repr(self.max_sim_s)]
         # stderr to a file, not a pipe nobody drains (a full pipe would stall the vehicle)
         self._stderr = tempfile.TemporaryFile(mode="w+")
+        env = None
+        if self.config.signing_key is not None:  # the key goes by the environment, never the command line
+            env = dict(os.environ, **{SIGNING_KEY_ENV: bytes(self.config.signing_key).hex()})
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
-                                     start_new_session=True)
+                                     start_new_session=True, env=env)
         t0 = time.monotonic()
         deadline = t0 + timeout_s
         next_notice = t0 + 1.0
