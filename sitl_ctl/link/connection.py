@@ -660,6 +660,17 @@ class _Codec(mavlink.MAVLink):
 
     sig_failure = ""
 
+    def decode(self, msgbuf):
+        """pymavlink's decode; a refused signed frame's reason says why: "Invalid signature
+        (bad_signature)" or "(replayed)"."""
+        self.sig_failure = ""
+        try:
+            return super().decode(msgbuf)
+        except mavlink.MAVError as e:
+            if e.message == "Invalid signature" and self.sig_failure:
+                raise mavlink.MAVError(f"Invalid signature ({self.sig_failure})") from None
+            raise
+
     def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
         s = self.signing
         h = hashlib.sha256()
@@ -842,23 +853,23 @@ class Link:
             for source, p in list(self._parsers.items()):
                 msgs = self._drain_parser(p)
                 if msgs:
-                    batches.append((source, p, msgs))
+                    batches.append((source, msgs))
         else:
             for source, data in chunks:
                 p = self._parser(source)
                 msgs = self._parse(p, data)
                 if msgs:
-                    batches.append((source, p, msgs))
+                    batches.append((source, msgs))
         if not batches:
             return []
         t_rx = time.monotonic()
         t_wall = time.time()
         out = []
         add_peer = getattr(self._t, "add_peer", None)
-        for source, p, msgs in batches:
+        for source, msgs in batches:
             for m in msgs:
                 if m.get_type() == "BAD_DATA":
-                    self._count_bad(source, p, m)
+                    self._count_bad(source, m)
                     continue
                 lk = self.locked
                 if lk is not None and ((source is not None and source != lk[0]) or m.get_srcSystem() != lk[1]
@@ -876,13 +887,13 @@ class Link:
                 out.append((t_rx, m))
         return out
 
-    def _count_bad(self, source, p, m) -> None:
-        if getattr(m, "reason", "") != "Invalid signature":  # pymavlink's words for a refused frame
+    def _count_bad(self, source, m) -> None:
+        reason = str(getattr(m, "reason", ""))
+        if not reason.startswith("Invalid signature"):  # pymavlink's words for a refused frame
             self.stats.rx_bad += 1
             return
         signed, sysid, compid, msg_id = _frame_header(bytes(m.data))
-        kind = (p.sig_failure or "bad_signature") if signed else "unsigned"
-        p.sig_failure = ""
+        kind = ("replayed" if "replayed" in reason else "bad_signature") if signed else "unsigned"
         self.stats.note_rejected(kind, source, sysid, compid, _msg_name(msg_id))
 
     def _drain_parser(self, p) -> list:
