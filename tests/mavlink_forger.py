@@ -2,7 +2,7 @@
 network would, and counts what it gets back.
 
     python tests/mavlink_forger.py --to 127.0.0.1:14540 --sysid 1 --compid 1 \
-        --mode unsigned|wrong-key --duration 3 --rate 50
+        --mode unsigned|wrong-key --duration 3 --rate 50 [--go-file PATH]
 
 It claims the vehicle's identity (HEARTBEAT as an armed ArduCopter, ATTITUDE rolled 60 deg,
 GLOBAL_POSITION_INT 1 km away, RC_CHANNELS with every stick and the engage switch at an
@@ -46,7 +46,12 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", choices=["unsigned", "wrong-key"], default="unsigned")
     ap.add_argument("--duration", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=50.0, help="forged batches per second")
+    ap.add_argument("--go-file", default=None, help="wait until this file exists before forging")
     a = ap.parse_args(argv)
+    if a.go_file:
+        t_end = time.monotonic() + 30.0
+        while not os.path.exists(a.go_file) and time.monotonic() < t_end:
+            time.sleep(0.005)
     host, port = a.to.rsplit(":", 1)
     dest = (host, int(port))
     mav = M.MAVLink(None, srcSystem=a.sysid, srcComponent=a.compid)

@@ -258,9 +258,10 @@ def test_provision_refuses_an_armed_vehicle():
 # --- a hostile third process at a flying session -----------------------------------------------
 
 
-def _forger(port: int, mode: str, duration_s: float) -> subprocess.Popen:
+def _forger(port: int, mode: str, duration_s: float, go_file: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, str(FORGER), "--to", f"127.0.0.1:{port}", "--sysid", "1",
-                             "--compid", "1", "--mode", mode, "--duration", repr(duration_s), "--rate", "50"],
+                             "--compid", "1", "--mode", mode, "--duration", repr(duration_s), "--rate", "100",
+                             "--go-file", str(go_file)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -278,8 +279,8 @@ def test_forger_claiming_the_vehicle_is_ignored_by_a_flying_session(tmp_path, si
 
     port = free_udp_port()
     url = f"udpin:127.0.0.1:{port}"
-    # with signing the forger speaks first: its heartbeat must not be the one locked onto
-    forger = _forger(port, mode, 6.0) if signing else None
+    go = tmp_path / "go"
+    forger = _forger(port, mode, 5.0, go)
     v = EmbeddedVehicle(VehicleConfig(listen=f"udpout:127.0.0.1:{port}", lockstep=True, rate_hz=100.0,
                                       start_mode="ALT_HOLD", signing_key=KEY if signing else None),
                         mode="thread")
@@ -288,25 +289,27 @@ def test_forger_claiming_the_vehicle_is_ignored_by_a_flying_session(tmp_path, si
         v.start()
         assert v.url == url
         vehicle_source = f"127.0.0.1:{v.server.link.local_address[1]}"
+        if signing:  # the forger is at the port before the session opens it: its heartbeat comes first
+            go.touch()
+            time.sleep(0.3)
         cfg = PipelineConfig(controller="two-step", trajectory="circle", time_base="lockstep")
         opts = SessionOptions(url=url, pipeline=cfg, log_dir=tmp_path / "log", engage_now=True, set_mode=True,
-                              stream_check_s=0.5, duration_s=1.5, signing=Signing(KEY) if signing else None)
+                              stream_check_s=0.5, duration_s=3.0, signing=Signing(KEY) if signing else None)
         session = Session(opts)
 
         async def run():
             task = asyncio.ensure_future(session.run())
-            nonlocal forger
-            if forger is None:  # without signing: the forger starts once the link has locked
+            if not signing:  # without signing the first vehicle heard wins: the forger starts after the lock
                 while session.link is None or session.link.locked is None:
-                    await asyncio.sleep(0.01)
-                forger = _forger(port, mode, 3.0)
+                    await asyncio.sleep(0.005)
+                go.touch()
             return await task
 
         res = asyncio.run(run())
         out, err = forger.communicate(timeout=15)
     finally:
         v.stop()
-        if forger is not None and forger.poll() is None:
+        if forger.poll() is None:
             forger.kill()
             forger.communicate()
     assert res.end_reason == "duration", res.detail
