@@ -323,3 +323,39 @@ def test_forger_claiming_the_vehicle_is_ignored_by_a_flying_session(tmp_path, si
     assert sent["received_datagrams"] == 0, sent
     if signing:
         assert link["rx_signed"] == link["rx_messages"] > 100
+
+
+# --- the command line ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--signing-key", "nothex"], "neither a file nor 64 hex digits"),
+    (["--signing-key", "00" * 32], "all-zero"),
+    (["--signing-passphrase", "pässword"], "ASCII"),
+    (["--signing-passphrase", "a", "--signing-key", "11" * 32], "not both"),
+    (["--signing-setup"], "needs the key"),
+    (["--signing-setup", "--signing-passphrase", "a"], "provisions an autopilot (--connect)"),
+])
+def test_bad_signing_input_is_one_line_before_anything_starts(tmp_path, args, says):
+    from click.testing import CliRunner
+
+    from sitl_ctl.cli import main
+
+    r = CliRunner().invoke(main, ["fly", "--log-dir", str(tmp_path / "log"), *args])
+    assert r.exit_code == 2 and says in r.output and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "log" / "session.json").exists()
+
+
+def test_the_summary_says_what_the_link_dropped(capsys):
+    from sitl_ctl.runtime.cli import print_summary
+
+    link = {"signing": {"key_id": "84c8b8eb"}, "rx_signed": 1284,
+            "locked_on": {"source": "127.0.0.1:14550", "system_id": 1, "component_id": 1},
+            "rejected": {"unsigned": 3, "other_source": 2}, "rejected_total": 5}
+    d = {"controller": "two-step", "gains": None, "output": "angles", "trajectory": "hover", "end_reason": "duration",
+         "ticks": 1, "rmse_position_m": None, "final_position_error_m": None, "max_position_error_m": None,
+         "max_tilt_deg": None, "diverged": False, "loop": {}, "tlog": "", "controller_log": "", "link": link}
+    print_summary(d)
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("  link:")]
+    assert line == ["  link: signed (key 84c8b8eb), 1284 signed frames in; locked on 127.0.0.1:14550 sysid 1 comp 1; "
+                    "dropped 5: 2 other source, 3 unsigned"], line

@@ -2,15 +2,18 @@
 
 ``open_link(url)`` takes the connection strings MAVProxy users write::
 
-    udpin:0.0.0.0:14550     listen for UDP; reply to every peer heard from
+    udpin:0.0.0.0:14550     listen for UDP; reply to the peers that sent a MAVLink message
+                            (once locked onto the vehicle: to the vehicle only)
     udp:0.0.0.0:14550       same as udpin (MAVProxy's reading of a bare udp:)
-    udpout:127.0.0.1:14550  send UDP to host:port; accept replies from anyone
+    udpout:127.0.0.1:14550  send UDP to host:port; accept replies (once locked: the vehicle's)
     tcp:127.0.0.1:5760      connect to a TCP server (ArduPilot SITL's SERIAL0)
     tcpin:0.0.0.0:5760      listen for TCP clients (several at once)
     /dev/ttyACM0,921600     serial port and baud (COM3,57600 on Windows)
 
 It speaks MAVLink 2 with the ``ardupilotmega`` dialect, using pymavlink only as the codec:
 the sockets are our own so that nothing ever blocks, prints, or reconnects behind our back.
+A client's link believes only the vehicle it locked onto, and with a key only signed frames
+(``Link``; keys and policies in ``signing.py``).
 
 ``Link.recv_nonblocking()`` never blocks: it drains whatever bytes the OS holds, parses
 them, writes each message to the tlog and returns ``[(t_rx_s, msg), ...]`` with
