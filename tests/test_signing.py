@@ -229,17 +229,29 @@ def test_provision_the_embedded_vehicle_then_only_signed_peers_are_heard():
         assert r["key_id"] == Signing(KEY).fingerprint and r["timestamp"] > signing_timestamp()
         read = M.MAVLink_param_request_read_message(1, 1, b"ANGLE_MAX", -1)
         with open_link(v.url) as plain:
-            plain.wait_heartbeat(3.0)
             plain.send(read)
             assert plain.wait_for(lambda m: m.get_type() == "PARAM_VALUE", 0.3) is None
         with open_link(v.url, signing=Signing(KEY, initial_timestamp=r["timestamp"] + 1)) as signed:
-            signed.wait_heartbeat(3.0)
             signed.send(read)
             pv = signed.wait_for(lambda m: m.get_type() == "PARAM_VALUE", 2.0)
             assert pv is not None and pv.get_signed() and pv.param_value == 3000
         assert v.server.link.stats.rejected.get("unsigned", 0) >= 1
+    finally:
+        v.stop()
+
+
+def test_provision_with_another_key_is_refused_with_the_reason():
+    """Once it signs, the vehicle ignores a SETUP_SIGNING signed with another key (ArduPilot:
+    only its current key, or SERIAL0): provision says so rather than flying unheard."""
+    from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
+
+    v = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", start="ground", signing_key=KEY),
+                        mode="thread").start()
+    try:
         with pytest.raises(ValueError, match="signed with another key"):
-            provision(v.url, OTHER, timeout_s=0.9)
+            provision(v.url, OTHER, timeout_s=1.5)  # 1 Hz heartbeat, then 3 x 0.5 s
+        assert v.server.link.stats.rejected.get("bad_signature", 0) >= 3  # our three SETUP_SIGNINGs
+        assert v.server.link.signing.key == KEY
     finally:
         v.stop()
 
