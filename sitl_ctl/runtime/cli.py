@@ -190,7 +190,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
                               status=status, notice=notice, realtime=realtime, overwrite=overwrite, motors_handover=(mode is OutputMode.MOTORS and embedded is not None),
                               takeoff_m=takeoff_m, land=land, signing=signing)
         if mode is OutputMode.RATES and embedded is not None:
-            _set_guid_options(connect)
+            _set_guid_options(connect, signing)
         result = asyncio.run(Session(opts).run())
     finally:
         if embedded is not None:
@@ -198,12 +198,12 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
     return result.to_json()
 
 
-def _set_guid_options(url: str) -> None:
+def _set_guid_options(url: str, signing=None) -> None:
     """The embedded vehicle starts with GUID_OPTIONS 0 (as ArduCopter): set bit 3 for rates."""
     from sitl_ctl.link.connection import open_link
     from sitl_ctl.link.params import ParamClient
 
-    with open_link(url) as link:
+    with open_link(url, signing=signing) as link:
         link.wait_heartbeat(10.0)
         ParamClient(link).set("GUID_OPTIONS", 8.0)
 
