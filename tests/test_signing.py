@@ -371,3 +371,27 @@ def test_the_summary_says_what_the_link_dropped(capsys):
     line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("  link:")]
     assert line == ["  link: signed (key 84c8b8eb), 1284 signed frames in; locked on 127.0.0.1:14550 sysid 1 comp 1; "
                     "dropped 5: 2 other source, 3 unsigned"], line
+
+
+def test_each_tcp_client_is_parsed_on_its_own():
+    """Two GCS clients of one listening link (the embedded vehicle's tcpin), each sending half
+    a frame, then the other half: both frames arrive whole (one shared parser would splice
+    one client's bytes into the other's frame and lose both)."""
+    srv = open_link("tcpin:127.0.0.1:0", source_system=1, source_component=1, heartbeat_hz=0, lock_vehicle=False)
+    a, b = (socket.create_connection(("127.0.0.1", srv.local_address[1])) for _ in range(2))
+    try:
+        fa = M.MAVLink_named_value_int_message(0, b"A", 1).pack(M.MAVLink(None, srcSystem=255, srcComponent=1))
+        fb = M.MAVLink_named_value_int_message(0, b"B", 2).pack(M.MAVLink(None, srcSystem=254, srcComponent=1))
+        drain(srv, 0.1)  # both accepted
+        a.sendall(fa[:7])
+        b.sendall(fb[:9])
+        drain(srv, 0.05)
+        a.sendall(fa[7:])
+        b.sendall(fb[9:])
+        got = drain(srv, 0.5, until=lambda ms: len(ms) >= 2)
+        assert sorted((m.get_srcSystem(), m.value) for m in got) == [(254, 2), (255, 1)]
+        assert srv.stats.rx_bad == 0
+    finally:
+        a.close()
+        b.close()
+        srv.close()
