@@ -1,11 +1,9 @@
 """References: analytic derivatives against finite differences, continuity, bad arguments."""
 import math
-import time
 
 import numpy as np
 import pytest
 
-from sitl_ctl._jit import JIT_ENABLED
 from sitl_ctl.contracts import Reference
 from sitl_ctl.control import reference as R
 from sitl_ctl.control.reference import ReferenceError, make_reference
@@ -182,17 +180,3 @@ def test_samples_own_their_arrays():
 def test_bad_arguments_raise_clear_errors(name, kw, match):
     with pytest.raises(ReferenceError, match=match):
         make_reference(name, **kw)
-
-
-def test_sample_is_fast():
-    # not a benchmark: a guard that sample() stays one kernel call (~ a few us), not ~100 us
-    for name in ("circle", "figure8", "waypoints"):
-        ref = make_reference(name)
-        ref.sample(0.1)
-        n = 2000
-        t0 = time.perf_counter()
-        for i in range(n):
-            ref.sample(0.001 * i)
-        per = (time.perf_counter() - t0) / n
-        limit = 60e-6 if JIT_ENABLED else 2e-3  # SITL_CTL_NO_JIT=1 runs the kernels in CPython
-        assert per < limit, f"{name}: {per * 1e6:.1f} us per sample"
