@@ -33,7 +33,7 @@ $(RUNTIME): pyproject.toml | $(BIN)/python
 	@touch $@
 
 $(TESTDEPS): pyproject.toml $(RUNTIME)
-	@echo "installing the test extras into $(VENV) (once; pytest, hypothesis, ahrs, MAVSDK, MAVProxy, matplotlib, scipy, dask)"
+	@echo "installing the test extras into $(VENV) (once; pytest, pytest-xdist, hypothesis, ahrs, MAVSDK, MAVProxy, matplotlib, scipy, dask)"
 	@$(PIP) install --no-compile -e '.[test]'
 	@$(PIP) install --no-compile --no-deps '$(MAVPROXY)'
 	@touch $@
@@ -46,8 +46,11 @@ fly: $(RUNTIME)
 	@$(BIN)/sitl-ctl fly
 
 # The everyday suite: everything but the long simulations and the real-SITL flights.
+# Two workers (pytest-xdist), a test file each at a time: most tests wait on a vehicle, a
+# subprocess or a socket, so the suite takes about half the time on two cores.
+TEST_WORKERS ?= 2
 test: $(TESTDEPS)
-	$(BIN)/python -m pytest -q -m "not slow and not sitl"
+	$(BIN)/python -m pytest -q -m "not slow and not sitl" -n $(TEST_WORKERS) --dist loadfile
 
 # What `make test` leaves out (CI runs both): long runs, and the real ArduCopter/PX4 SITL
 # flights when SITL_CTL_ARDUCOPTER / SITL_CTL_PX4 name a build (they skip with the reason otherwise).

@@ -276,9 +276,9 @@ def _fly(tmp_path, time_base: str, controller: str = "two-step", output: str = "
            "--controller", controller, "--output", output, "--trajectory", "circle", "--json", str(jpath),
            "--lockstep" if time_base == "lockstep" else "--no-lockstep"]
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)  # SIGKILL on timeout
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)  # SIGKILL on timeout
     except subprocess.TimeoutExpired as exc:
-        raise AssertionError(f"sitl-ctl fly did not finish in 60 s: {exc.stdout} {exc.stderr}") from None
+        raise AssertionError(f"sitl-ctl fly did not finish in 240 s: {exc.stdout} {exc.stderr}") from None
     assert jpath.exists(), f"sitl-ctl fly wrote no summary (rc {proc.returncode}): {proc.stdout} {proc.stderr}"
     res = _Flight(json.loads(jpath.read_text()))
     assert res.end_reason == "duration", res.detail
