@@ -127,7 +127,7 @@ def test_pwm_from_norm_inverts_norm_input_dz_with_an_offset_calibration():
 
 def test_tilt_beyond_angle_max_saturates_the_stick():
     s = encode.angle_sticks(euler_to_q(60 * DEG, 0.0, 0.0), 0.0, 0.0, StickMap())
-    assert s[1] == 2000
+    assert s[1] == StickMap().roll.max_us == 1900  # RC1_MAX, ArduPilot's default
 
 
 # --- release and generic override ----------------------------------------------------------

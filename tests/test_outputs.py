@@ -212,3 +212,32 @@ def test_beyond_angle_max_the_tilt_is_shortened_keeping_its_direction(roll, pitc
     assert math.acos(min(1.0, z2[2])) <= math.radians(30.0) + 2e-3
     ang = math.atan2(z[1], z[0]) - math.atan2(z2[1], z2[0])
     assert abs(math.remainder(ang, 2 * math.pi)) < 0.02  # same direction (to the 1 us step)
+
+
+def test_one_set_of_ardupilot_defaults_for_every_reader():
+    """A parameter the vehicle did not answer takes ArduPilot's default wherever it is read:
+    RC_Channel's RCn_MIN/TRIM/MAX 1100/1500/1900, Copter's dead zones 20 (sticks) / 30 (throttle)."""
+    from sitl_ctl.control.stick_reference import StickReference
+    from sitl_ctl.link import params as P
+
+    want = P.StickCal(1100.0, 1500.0, 1900.0, 20.0, False)
+    assert P.StickCal() == want
+    ap = P._settings_from({}, None)
+    ang = o.AnglesSettings.from_params({})
+    assert ap.sticks == {"roll": want, "pitch": want, "yaw": want}
+    assert (ang.roll, ang.pitch, ang.yaw) == (want, want, want) and o.AnglesSettings().roll == want
+    rates = o.RatesSettings.from_params({})
+    assert (rates.throttle.min_us, rates.throttle.max_us, rates.throttle_dz_us) == (1100.0, 1900.0, 30.0)
+    assert rates.throttle == o.RatesSettings().throttle
+    ref = StickReference().anchor(np.zeros(3), 0.0, 0.0, {})
+    assert set(ref._cal.values()) == {(1100.0, 1500.0, 1900.0, 20.0, False)}
+    # a remapped, calibrated radio: every reader follows RCMAP and the RCn values
+    vp = {"RCMAP_ROLL": 2, "RCMAP_PITCH": 1, "RCMAP_THROTTLE": 4, "RCMAP_YAW": 3,
+          "RC2_MIN": 990, "RC2_TRIM": 1510, "RC2_MAX": 2010, "RC2_DZ": 15, "RC4_MIN": 1005, "RC4_MAX": 1995}
+    ang = o.AnglesSettings.from_params(vp)
+    assert (ang.roll_ch, ang.pitch_ch, ang.throttle_ch, ang.yaw_ch) == (2, 1, 4, 3)
+    assert ang.roll == P.StickCal(990.0, 1510.0, 2010.0, 15.0) == P._settings_from(vp, None).sticks["roll"]
+    rates = o.RatesSettings.from_params(vp)
+    assert (rates.throttle_ch, rates.throttle.min_us, rates.throttle.max_us) == (4, 1005.0, 1995.0)
+    ref = StickReference().anchor(np.zeros(3), 0.0, 0.0, vp)
+    assert ref.channels == (2, 1, 3) and ref._cal[2] == (990.0, 1510.0, 2010.0, 15.0, False)

@@ -12,7 +12,7 @@ import pytest
 from sitl_ctl.frames import euler_to_q, q_to_euler
 from sitl_ctl.link import encode
 from sitl_ctl.link.connection import mavlink, open_link
-from sitl_ctl.link.params import ParamClient, read_ardupilot_settings
+from sitl_ctl.link.params import ParamClient, read_ardupilot_params, read_ardupilot_settings
 from sitl_ctl.sim.pilot import PilotParams, SimulatedPilot
 from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig, VehicleSim
 
@@ -454,6 +454,14 @@ def test_embedded_vehicle_subprocess_and_settings():
         s = read_ardupilot_settings(link, timeout_s=0.3, retries=2)
         assert s.gcs_sysid_param == "SYSID_MYGCS" and s.gcs_sysid == 255 and s.angle_max_cdeg == 3000
         assert s.sched_loop_rate_hz == 1000 and not s.thrust_is_thrust and s.rc_override_time_s == 3.0
+        # one reading of the parameters, one interpretation: the angles output's stick map from
+        # the runtime's parameter dict is the one the settings reader makes
+        from sitl_ctl.link.encode import StickMap
+        from sitl_ctl.runtime.outputs import AnglesSettings
+
+        params = read_ardupilot_params(link)
+        assert {"ANGLE_MAX", "RCMAP_ROLL", "RC1_MIN", "RC4_REVERSED", "MOT_THST_HOVER"} <= set(params)
+        assert AnglesSettings.from_params(params).stick_map == StickMap.from_settings(s)
         assert ParamClient(link).set("GUID_OPTIONS", 8, M.MAV_PARAM_TYPE_INT32) == 8.0
         assert link.set_mode(2).accepted
         assert link.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == 2, 3.0) is not None

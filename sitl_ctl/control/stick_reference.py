@@ -62,7 +62,6 @@ __all__ = ["STICK_NAMES", "StickParams", "StickReference", "StickError", "filter
 STICK_NAMES = tuple(n for n in trajectory_names() if trajectory_kind(n) is TrajectoryKind.STICKS)
 
 # ArduPilot RCn_* defaults (RC_Channel.cpp) and ArduCopter's stick dead zone
-_RC_DEFAULTS = {"MIN": 1100.0, "TRIM": 1500.0, "MAX": 1900.0, "DZ": 20.0, "REVERSED": 0.0}
 _VALID_US = (800, 2200)  # outside: a failed or absent channel (0 = not on the radio)
 
 
@@ -233,9 +232,10 @@ class StickReference:
 
     # -- engage -------------------------------------------------------------------------
     def channel_map(self, vehicle_params: Mapping[str, float]) -> tuple[int, int, int]:
-        vp = vehicle_params
-        return (self.p.roll_ch or int(vp.get("RCMAP_ROLL", 1)), self.p.pitch_ch or int(vp.get("RCMAP_PITCH", 2)),
-                self.p.yaw_ch or int(vp.get("RCMAP_YAW", 4)))
+        from sitl_ctl.link.params import rc_map
+
+        r, p, _t, y = rc_map(vehicle_params)
+        return self.p.roll_ch or r, self.p.pitch_ch or p, self.p.yaw_ch or y
 
     def check_channels(self, vehicle_params: Mapping[str, float], driven: tuple[int, ...]) -> None:
         """Refuse stick channels the output overrides (RC_CHANNELS would echo our command)."""
@@ -251,12 +251,14 @@ class StickReference:
     def anchor(self, p0_ned_m: np.ndarray, yaw0_rad: float, t0_s: float,
                vehicle_params: Mapping[str, float] | None = None, driven: tuple[int, ...] = ()) -> "StickReference":
         """Start at the engage point at rest: P_d = P0, V_d and its derivatives 0, yaw_d = psi0."""
+        from sitl_ctl.link.params import COPTER_DEAD_ZONE_US, rc_channel
+
         vp = dict(vehicle_params or {})
         self.check_channels(vp, driven)
         self.channels = self.channel_map(vp)
         self._cal = {}
         for ch in self.channels:
-            c = {k: float(vp.get(f"RC{ch}_{k}", d)) for k, d in _RC_DEFAULTS.items()}
+            c = rc_channel(vp, ch, COPTER_DEAD_ZONE_US["roll"])  # ArduPilot's defaults where missing
             if self.p.dead_zone_us is not None:
                 c["DZ"] = float(self.p.dead_zone_us)
             if not c["MIN"] < c["TRIM"] < c["MAX"]:

@@ -8,17 +8,26 @@ does that when told the vehicle is PX4.
 A parameter the vehicle does not have is not answered at all (ArduPilot sends nothing), so
 every read has a timeout and a retry count, and a missing parameter reads as None.
 
-``read_ardupilot_settings`` reads what the runtime needs before it flies ArduCopter: the
+This module is the one place that reads ArduPilot's parameters and gives their defaults:
+``read_ardupilot_params`` asks the vehicle for the names the runtime depends on (the
 lean-angle scale, the override timeout and GCS system id, GUID_OPTIONS, the scheduler rate
-(which caps stream rates), and the stick calibration of the roll/pitch/yaw channels.
+that caps stream rates, the throttle curve, and the calibration of the mapped RC channels);
+``rc_map``, ``rc_channel`` and ``stick_cal`` turn such a mapping into channel numbers and
+calibrations, with ArduPilot's defaults for what is missing (RC_Channel: RCn_MIN 1100,
+RCn_TRIM 1500, RCn_MAX 1900, RCn_REVERSED 0; Copter's default dead zones 20 us on roll,
+pitch and yaw, 30 us on the throttle); ``read_ardupilot_settings`` is the two together.
+The output modes (``sitl_ctl.runtime.outputs``) and the sticks reference build their
+settings from these, never from parameter names of their own.
 """
 from __future__ import annotations
 
 import math
 import struct
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Iterable, Mapping
 
-from sitl_ctl.link.connection import Link, mavlink
+if TYPE_CHECKING:  # pymavlink is imported where a message is built, not to read settings
+    from sitl_ctl.link.connection import Link
 
 __all__ = [
     "decode_param_value",
@@ -28,17 +37,29 @@ __all__ = [
     "ArduPilotSettings",
     "read_ardupilot_settings",
     "read_ardupilot_settings_async",
+    "read_ardupilot_params",
+    "read_ardupilot_params_async",
+    "ardupilot_param_names",
+    "rc_map",
+    "rc_channel",
+    "stick_cal",
+    "RC_DEFAULTS",
+    "COPTER_DEAD_ZONE_US",
     "GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST",
 ]
 
 # GUID_OPTIONS bit 3: "SetAttitudeTarget interprets Thrust As Thrust" (else as climb rate).
 GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST = 8
 
-_INT_TYPES = {
-    mavlink.MAV_PARAM_TYPE_UINT8: "B", mavlink.MAV_PARAM_TYPE_INT8: "b",
-    mavlink.MAV_PARAM_TYPE_UINT16: "H", mavlink.MAV_PARAM_TYPE_INT16: "h",
-    mavlink.MAV_PARAM_TYPE_UINT32: "I", mavlink.MAV_PARAM_TYPE_INT32: "i",
-}
+# MAV_PARAM_TYPE (common.xml): UINT8 1, INT8 2, UINT16 3, INT16 4, UINT32 5, INT32 6, REAL32 9
+MAV_PARAM_TYPE_REAL32 = 9
+_INT_TYPES = {1: "B", 2: "b", 3: "H", 4: "h", 5: "I", 6: "i"}
+
+# RC_Channel::var_info defaults (RCn_DZ's own default is 0; Copter::default_dead_zones sets
+# 20 us on roll, pitch and yaw and 30 us on the throttle, which is what a vehicle reports).
+RC_DEFAULTS = {"MIN": 1100.0, "TRIM": 1500.0, "MAX": 1900.0, "REVERSED": 0.0}
+COPTER_DEAD_ZONE_US = {"roll": 20.0, "pitch": 20.0, "throttle": 30.0, "yaw": 20.0}
+RCMAP_DEFAULTS = (("ROLL", 1), ("PITCH", 2), ("THROTTLE", 3), ("YAW", 4))
 
 
 def decode_param_value(value: float, param_type: int, bytewise: bool) -> float:
@@ -88,6 +109,8 @@ class ParamClient:
         return pred
 
     def _request(self, name: str):
+        from sitl_ctl.link.connection import mavlink
+
         if not name or len(name) > 16:
             raise ValueError(f"parameter names are 1..16 characters, got {name!r}")
         return mavlink.MAVLink_param_request_read_message(
@@ -130,9 +153,11 @@ class ParamClient:
                 return n, v
         return None
 
-    def set(self, name: str, value: float, param_type: int = mavlink.MAV_PARAM_TYPE_REAL32,
+    def set(self, name: str, value: float, param_type: int = MAV_PARAM_TYPE_REAL32,
             timeout_s: float = 0.5, retries: int = 3) -> float | None:
         """PARAM_SET; returns the value the vehicle echoes (None if it never did)."""
+        from sitl_ctl.link.connection import mavlink
+
         value = float(value)
         if not math.isfinite(value):
             raise ValueError(f"{name}: refusing to set a non-finite value")
@@ -151,10 +176,10 @@ class ParamClient:
 class StickCal:
     """One RC channel's calibration (RCn_MIN/TRIM/MAX/DZ/REVERSED), microseconds."""
 
-    min_us: float = 1000.0
-    trim_us: float = 1500.0
-    max_us: float = 2000.0
-    dz_us: float = 20.0
+    min_us: float = RC_DEFAULTS["MIN"]
+    trim_us: float = RC_DEFAULTS["TRIM"]
+    max_us: float = RC_DEFAULTS["MAX"]
+    dz_us: float = COPTER_DEAD_ZONE_US["roll"]
     reversed: bool = False
 
     def __post_init__(self) -> None:
@@ -201,21 +226,38 @@ class ArduPilotSettings:
 _SYSID_NAMES = ("MAV_GCS_SYSID", "SYSID_MYGCS")  # renamed in ArduPilot 4.7
 
 
-def _settings_from(values: dict[str, float], sysid: tuple[str, float] | None) -> ArduPilotSettings:
+def rc_map(params: Mapping[str, float]) -> tuple[int, int, int, int]:
+    """(roll, pitch, throttle, yaw) RC channels: RCMAP_ROLL, _PITCH, _THROTTLE, _YAW (1, 2, 3, 4)."""
+    return tuple(int(_get(params, f"RCMAP_{a}", d)) for a, d in RCMAP_DEFAULTS)
+
+
+def rc_channel(params: Mapping[str, float], ch: int, dz_default_us: float) -> dict[str, float]:
+    """RCn_MIN/TRIM/MAX/DZ/REVERSED of channel ``ch``, ArduPilot's default where one is missing."""
+    out = {k: float(_get(params, f"RC{ch}_{k}", d)) for k, d in RC_DEFAULTS.items()}
+    out["DZ"] = float(_get(params, f"RC{ch}_DZ", dz_default_us))
+    return out
+
+
+def stick_cal(params: Mapping[str, float], ch: int, dz_default_us: float = COPTER_DEAD_ZONE_US["roll"]) -> StickCal:
+    """Channel ``ch``'s stick calibration (ValueError when MIN < TRIM - DZ < TRIM + DZ < MAX fails)."""
+    c = rc_channel(params, ch, dz_default_us)
+    return StickCal(c["MIN"], c["TRIM"], c["MAX"], c["DZ"], bool(int(c["REVERSED"])))
+
+
+def _get(params: Mapping[str, float], name: str, default: float) -> float:
+    v = params.get(name)
+    return default if v is None else v
+
+
+def _settings_from(values: dict[str, float | None], sysid: tuple[str, float] | None) -> ArduPilotSettings:
     d = ArduPilotSettings()
     missing = [k for k, v in values.items() if v is None]
     if sysid is None:
         missing.append("MAV_GCS_SYSID|SYSID_MYGCS")
-
-    def g(name, default):
-        v = values.get(name)
-        return default if v is None else v
-
-    rcmap = tuple(int(g(f"RCMAP_{a}", b)) for a, b in (("ROLL", 1), ("PITCH", 2), ("THROTTLE", 3), ("YAW", 4)))
-    sticks = {}
-    for axis, ch in (("roll", rcmap[0]), ("pitch", rcmap[1]), ("yaw", rcmap[3])):
-        sticks[axis] = StickCal(g(f"RC{ch}_MIN", 1000.0), g(f"RC{ch}_TRIM", 1500.0), g(f"RC{ch}_MAX", 2000.0),
-                                g(f"RC{ch}_DZ", 20.0), bool(g(f"RC{ch}_REVERSED", 0.0)))
+    rcmap = rc_map(values)
+    sticks = {axis: stick_cal(values, ch, COPTER_DEAD_ZONE_US[axis])
+              for axis, ch in (("roll", rcmap[0]), ("pitch", rcmap[1]), ("yaw", rcmap[3]))}
+    g = lambda name, default: _get(values, name, default)  # noqa: E731
     return ArduPilotSettings(
         angle_max_cdeg=g("ANGLE_MAX", d.angle_max_cdeg),
         rc_override_time_s=g("RC_OVERRIDE_TIME", d.rc_override_time_s),
@@ -231,13 +273,52 @@ def _settings_from(values: dict[str, float], sysid: tuple[str, float] | None) ->
     )
 
 
+# What the runtime reads before it flies ArduCopter (the output modes, the altitude loop).
 _BASE_NAMES = ("ANGLE_MAX", "RC_OVERRIDE_TIME", "GUID_OPTIONS", "SCHED_LOOP_RATE", "PILOT_Y_RATE",
                "PILOT_Y_EXPO", "RCMAP_ROLL", "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW")
+_RUNTIME_NAMES = ("MOT_THST_HOVER",  # rates: stick -> thrust by ArduCopter's curve (runtime.outputs)
+                  "PILOT_SPEED_UP", "PILOT_SPEED_DN", "THR_DZ")  # --altitude hold (control.altitude)
 
 
 def _stick_names(values) -> list[str]:
-    chans = {int(values.get("RCMAP_ROLL") or 1), int(values.get("RCMAP_PITCH") or 2), int(values.get("RCMAP_YAW") or 4)}
-    return [f"RC{c}_{s}" for c in sorted(chans) for s in ("MIN", "TRIM", "MAX", "DZ", "REVERSED")]
+    return [f"RC{c}_{s}" for c in sorted(set(rc_map(values))) for s in ("MIN", "TRIM", "MAX", "DZ", "REVERSED")]
+
+
+def ardupilot_param_names(values: Mapping[str, float] | None = None, motors: bool = False) -> list[str]:
+    """The parameters the runtime reads: the base names, and (once RCMAP_* are in ``values``)
+    the calibration of the four mapped channels; ``motors`` adds SERVO1..4_FUNCTION."""
+    names = list(_BASE_NAMES) + list(_RUNTIME_NAMES)
+    if values is not None:
+        names += _stick_names(values)
+    if motors:
+        names += [f"SERVO{i}_FUNCTION" for i in range(1, 5)]
+    return names
+
+
+def read_ardupilot_params(link: "Link", motors: bool = False, timeout_s: float = 0.3,
+                          retries: int = 2) -> dict[str, float]:
+    """The parameters of ``ardupilot_param_names`` the vehicle answered (blocking)."""
+    pc = ParamClient(link)
+    out = _read_all(pc, ardupilot_param_names(motors=motors), timeout_s, retries)
+    out.update(_read_all(pc, _stick_names(out), timeout_s, retries))
+    return out
+
+
+async def read_ardupilot_params_async(link: "Link", motors: bool = False, timeout_s: float = 0.3,
+                                      retries: int = 2) -> dict[str, float]:
+    pc = ParamClient(link)
+    out: dict[str, float] = {}
+    for names in (ardupilot_param_names(motors=motors), None):
+        for n in (names if names is not None else _stick_names(out)):
+            v = await pc.read_async(n, timeout_s, retries)
+            if v is not None:
+                out[n] = v
+    return out
+
+
+def _read_all(pc: ParamClient, names: Iterable[str], timeout_s: float, retries: int) -> dict[str, float]:
+    vals = {n: pc.read(n, timeout_s, retries) for n in names}
+    return {n: v for n, v in vals.items() if v is not None}
 
 
 def read_ardupilot_settings(link: Link, timeout_s: float = 0.5, retries: int = 2) -> ArduPilotSettings:

@@ -40,7 +40,7 @@ from sitl_ctl.records import ControlOutput, VehicleState
 
 from sitl_ctl.link import encode
 from sitl_ctl.link.ardupilot import RC_IGNORE, RC_IGNORE_HIGH, RC_RELEASE_HIGH, RC_RELEASE_LOW
-from sitl_ctl.link.params import StickCal
+from sitl_ctl.link.params import COPTER_DEAD_ZONE_US, RC_DEFAULTS, StickCal, rc_channel, rc_map, stick_cal
 
 N_OVERRIDE = encode.N_RC
 
@@ -61,12 +61,10 @@ def is_release(msg) -> bool:
                for i in range(1, N_OVERRIDE + 1))
 
 
-def _stick_cal(params: Mapping[str, float], ch: int, default_dz: float) -> StickCal:
-    """RCn_MIN/TRIM/MAX/DZ/REVERSED; missing ones take ArduPilot's defaults (1100/1500/1900)."""
-    g = lambda k, d: float(params.get(f"RC{ch}_{k}", d))  # noqa: E731
+def _stick_cal(params: Mapping[str, float], ch: int, axis: str) -> StickCal:
+    """Channel ``ch``'s calibration (``link.params.stick_cal``: ArduPilot's defaults where missing)."""
     try:
-        return StickCal(g("MIN", 1100.0), g("TRIM", 1500.0), g("MAX", 1900.0), g("DZ", default_dz),
-                        bool(int(g("REVERSED", 0))))
+        return stick_cal(params, ch, COPTER_DEAD_ZONE_US[axis])
     except ValueError as exc:
         raise OutputError(f"RC{ch}: {exc}") from None
 
@@ -87,9 +85,9 @@ class AnglesSettings:
     pitch_ch: int = 2  # RCMAP_PITCH
     throttle_ch: int = 3  # RCMAP_THROTTLE (never driven: 65535)
     yaw_ch: int = 4  # RCMAP_YAW
-    roll: StickCal = field(default_factory=lambda: StickCal(1100.0, 1500.0, 1900.0, 20.0))
-    pitch: StickCal = field(default_factory=lambda: StickCal(1100.0, 1500.0, 1900.0, 20.0))
-    yaw: StickCal = field(default_factory=lambda: StickCal(1100.0, 1500.0, 1900.0, 20.0))
+    roll: StickCal = field(default_factory=StickCal)  # ArduPilot's defaults (link.params)
+    pitch: StickCal = field(default_factory=StickCal)
+    yaw: StickCal = field(default_factory=StickCal)
     yaw_control: bool = True  # False leaves the yaw stick to the pilot (65535)
 
     def __post_init__(self) -> None:
@@ -115,8 +113,7 @@ class AnglesSettings:
 
     @staticmethod
     def from_params(params: Mapping[str, float], **kw) -> "AnglesSettings":
-        rmap = {k: int(params.get(f"RCMAP_{k}", d)) for k, d in
-                (("ROLL", 1), ("PITCH", 2), ("THROTTLE", 3), ("YAW", 4))}
+        rmap = dict(zip(("ROLL", "PITCH", "THROTTLE", "YAW"), rc_map(params)))
         rate = params.get("PILOT_Y_RATE")
         if rate is None or rate <= 0:  # before 4.5: ACRO_YAW_P (x 45 deg/s), 0 means default
             rate = 45.0 * float(params.get("ACRO_YAW_P", 4.5))
@@ -125,9 +122,9 @@ class AnglesSettings:
             pilot_yaw_rate_deg_s=float(rate),
             pilot_yaw_expo=float(params.get("PILOT_Y_EXPO", 0.0)),
             roll_ch=rmap["ROLL"], pitch_ch=rmap["PITCH"], throttle_ch=rmap["THROTTLE"], yaw_ch=rmap["YAW"],
-            roll=_stick_cal(params, rmap["ROLL"], 20.0),
-            pitch=_stick_cal(params, rmap["PITCH"], 20.0),
-            yaw=_stick_cal(params, rmap["YAW"], 20.0),
+            roll=_stick_cal(params, rmap["ROLL"], "roll"),
+            pitch=_stick_cal(params, rmap["PITCH"], "pitch"),
+            yaw=_stick_cal(params, rmap["YAW"], "yaw"),
             **kw,
         )
 
@@ -199,8 +196,8 @@ def check_rates_allowed(autopilot: str, params: Mapping[str, float]) -> None:
 class ThrottleCal:
     """The throttle channel's RCn_MIN / RCn_MAX (us): 0..1 throttle between them."""
 
-    min_us: float = 1100.0
-    max_us: float = 1900.0
+    min_us: float = RC_DEFAULTS["MIN"]
+    max_us: float = RC_DEFAULTS["MAX"]
 
     def __post_init__(self) -> None:
         if not self.max_us > self.min_us:
@@ -216,7 +213,7 @@ class RatesSettings:
     # thst_hover set the stick maps to thrust by ArduCopter's own throttle curve
     # (``pilot_desired_throttle``); None (PX4, or not readable) keeps the linear 0..1.
     thst_hover: float | None = None
-    throttle_dz_us: float = 30.0  # Copter::default_dead_zones: 30 on the throttle
+    throttle_dz_us: float = COPTER_DEAD_ZONE_US["throttle"]
     throttle_reversed: bool = False
     # PX4 (MPC_THR_HOVER read): its manual throttle curve, thrust at stick 0, 0.5, 1
     # (MulticopterAttitudeControl::throttle_curve: MPC_THR_CURVE 0 rescales mid stick to
@@ -225,18 +222,18 @@ class RatesSettings:
 
     @staticmethod
     def from_params(params: Mapping[str, float]) -> "RatesSettings":
-        ch = int(params.get("RCMAP_THROTTLE", 3))
+        ch = rc_map(params)[2]
+        c = rc_channel(params, ch, COPTER_DEAD_ZONE_US["throttle"])
         hover = params.get("MOT_THST_HOVER")
         px4_curve = None
         if params.get("MPC_THR_HOVER") is not None:
             lo, hi = float(params.get("MPC_MANTHR_MIN", 0.08)), float(params.get("MPC_THR_MAX", 1.0))
             mid = float(params["MPC_THR_HOVER"]) if int(params.get("MPC_THR_CURVE", 0)) != 1 else 0.5 * (lo + hi)
             px4_curve = (lo, mid, hi)
-        return RatesSettings(ThrottleCal(float(params.get(f"RC{ch}_MIN", 1100.0)),
-                                         float(params.get(f"RC{ch}_MAX", 1900.0))), ch,
+        return RatesSettings(ThrottleCal(c["MIN"], c["MAX"]), ch,
                              thst_hover=None if hover is None or not math.isfinite(hover) else float(hover),
-                             throttle_dz_us=float(params.get(f"RC{ch}_DZ", 30.0)),
-                             throttle_reversed=bool(int(params.get(f"RC{ch}_REVERSED", 0))), px4_curve=px4_curve)
+                             throttle_dz_us=c["DZ"], throttle_reversed=bool(int(c["REVERSED"])),
+                             px4_curve=px4_curve)
 
 
 def throttle_fraction(pwm_us: float, cal: ThrottleCal) -> float:
@@ -332,7 +329,7 @@ class MotorsSettings:
                                   f"motor {i} follows an RC channel; it is {f if f is not None else 'unreadable'}. "
                                   "Suggested: SERVO1..4_FUNCTION = 59, 60, 61, 62 (RC channels 9-12)")
             chans.append(int(f) - 50)
-        return MotorsSettings(tuple(chans), int(params.get("RCMAP_THROTTLE", 3)))
+        return MotorsSettings(tuple(chans), rc_map(params)[2])
 
 
 def motors_command(pwm_us: Sequence[float], cfg: MotorsSettings, target_system: int = 1, target_component: int = 1):
