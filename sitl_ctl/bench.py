@@ -16,7 +16,7 @@ One run measures, in order:
 * ``attitude``     accuracy, not speed: the ECF's roll/pitch/yaw RMS against SIMSTATE on the
   recorded ArduCopter SITL flight of a source checkout (``replay.accuracy``), EKF3 beside;
 * ``loop``         the runtime loop's achieved rate and jitter at 200 and 400 Hz against
-  the embedded vehicle (``sitl_ctl.runtime.bench_loop``), 60 s each (``--quick``: 3 s).
+  the embedded vehicle (``sitl_ctl.runtime.fly.bench_loop``), 60 s each (``--quick``: 3 s).
 
 A piece that is not importable (not written yet, or a dependency missing) is reported as
 "not available" with the reason; nothing here fails because something else is slow.
@@ -308,9 +308,9 @@ def bench_replay(minutes: float, workdir: Path) -> dict[str, Any]:
 
 
 def bench_loops(seconds: float) -> dict[str, Any]:
-    """``sitl_ctl.runtime.cli.bench_loop`` (runtime helper): a wall-clock fly session against
+    """``sitl_ctl.runtime.fly.bench_loop`` (runtime helper): a wall-clock fly session against
     the embedded vehicle at each rate, its loop summary."""
-    from sitl_ctl.runtime.cli import bench_loop
+    from sitl_ctl.runtime.fly import bench_loop
 
     out = {}
     for rate in (200.0, 400.0):

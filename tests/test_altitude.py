@@ -122,7 +122,7 @@ ALT_BOUND_M = 0.05
 @pytest.mark.parametrize("output", ["rates", "motors"])
 @pytest.mark.parametrize("altitude", ["hold", "auto"])
 def test_hold_and_auto_keep_the_altitude_on_the_embedded_vehicle(tmp_path, output, altitude):
-    from sitl_ctl.runtime.cli import run_fly
+    from sitl_ctl.runtime.fly import run_fly
 
     d = run_fly(output=output, altitude=altitude, duration_s=4.0, trajectory="circle", log_dir=tmp_path)
     assert d["end_reason"] == "duration" and not d["diverged"], d["end_detail"]
@@ -142,7 +142,7 @@ def test_hold_and_auto_keep_the_altitude_on_the_embedded_vehicle(tmp_path, outpu
 @pytest.mark.integration
 def test_auto_tracks_the_trajectorys_altitude(tmp_path):
     """auto is full 3-D position control: a 1 m climb in the reference is flown."""
-    from sitl_ctl.runtime.cli import run_fly
+    from sitl_ctl.runtime.fly import run_fly
 
     d = run_fly(output="rates", altitude="auto", duration_s=5.0, trajectory="step", log_dir=tmp_path,
                 trajectory_kw={"start_ned_m": [0.0, 0.0, 0.0], "end_ned_m": [0.0, 0.0, -1.0], "t_start_s": 0.5,

@@ -44,7 +44,7 @@ def test_failsafe_exit_code_and_no_overwrite(tmp_path):
 
 
 def test_default_log_dirs_are_unique_within_a_second(tmp_path, monkeypatch):
-    from sitl_ctl.runtime.cli import _default_log_dir
+    from sitl_ctl.runtime.fly import default_log_dir as _default_log_dir
     from sitl_ctl.runtime.session import claim_log_dir
 
     monkeypatch.chdir(tmp_path)

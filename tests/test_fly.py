@@ -136,7 +136,7 @@ def _offline_rmse() -> float:
 
 @pytest.mark.parametrize("output", ["angles", "rates", "motors"])
 def test_each_output_tracks_like_the_offline_simulation(tmp_path, output):
-    from sitl_ctl.runtime.cli import run_fly
+    from sitl_ctl.runtime.fly import run_fly
 
     d = run_fly(output=output, duration_s=3.0, trajectory="circle", log_dir=tmp_path / output)
     assert d["end_reason"] == "duration" and not d["diverged"], d["end_detail"]
@@ -225,7 +225,7 @@ def test_motors_refused_without_props_off_confirmation():
 
 def test_ecf_estimator_in_the_loop(tmp_path):
     """--estimator ecf: the complementary filter on SCALED_IMU (+ GPS) flies the vehicle."""
-    from sitl_ctl.runtime.cli import run_fly
+    from sitl_ctl.runtime.fly import run_fly
 
     d = run_fly(estimator="ecf", duration_s=2.0, trajectory="hover", log_dir=tmp_path)
     assert d["end_reason"] == "duration" and not d["diverged"], d["end_detail"]
@@ -293,7 +293,7 @@ def test_rates_engage_in_hover_keeps_the_pilots_altitude(tmp_path):
     """rates: SET_ATTITUDE_TARGET thrust is the pilot's stick through ArduCopter's throttle
     curve (mid stick = MOT_THST_HOVER), so engaging in hover changes no thrust and the
     altitude stays the pilot's (it used to climb 10 -> 13.7 m in 1.5 s)."""
-    from sitl_ctl.runtime.cli import run_fly
+    from sitl_ctl.runtime.fly import run_fly
 
     d = run_fly(output="rates", altitude="pilot", duration_s=3.0, trajectory="hover", log_dir=tmp_path)
     assert d["end_reason"] == "duration" and not d["diverged"], d["end_detail"]

@@ -41,7 +41,7 @@ def _bounded_wall_time():
 
 
 def _fly(px4, tmp_path, **kw):
-    from sitl_ctl.runtime.cli import run_fly
+    from sitl_ctl.runtime.fly import run_fly
 
     args = dict(connect=px4.offboard_url, output="rates", altitude="auto", engage_now=True, trajectory="hover",
                 duration_s=6.0, log_dir=tmp_path)

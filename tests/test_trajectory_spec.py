@@ -287,7 +287,7 @@ def test_simulate_flies_the_spec(monkeypatch):
 
 
 def test_fly_passes_the_spec_and_stick_speed(monkeypatch):
-    import sitl_ctl.runtime.cli as rc
+    import sitl_ctl.runtime.cli as rc  # the command calls the engine through its own name
 
     calls = []
 
