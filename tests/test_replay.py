@@ -160,9 +160,11 @@ def test_torn_header_in_the_middle_resyncs_to_the_next_record(tmp_path, engine):
 
 def test_clock_jumps_and_gaps_are_counted_and_replay_time_is_monotonic(tmp_path, engine):
     mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    from sitl_ctl.replay.tlog import CLOCK_STEP_RECORDS as N
+
+    back = [1_000 * (k + 1) for k in range(N + 2)]  # the clock stepped back ~2 s: a stream from 1 ms on
     stamps = [0, 10_000, 20_000, 2_020_000,  # a 2 s gap
-              2_030_000, 1_000, 2_000,  # clock stepped back ~2 s
-              3_000, 7_200_000_000_000]  # and forward two hours
+              2_030_000, *back, 7_200_000_000_000]  # and forward two hours
     data = b"".join(struct.pack(">Q", T0_US + s) + bytes(mav2.MAVLink_attitude_message(i, 0, 0, 0, 0, 0, 0).pack(mav))
                     for i, s in enumerate(stamps))
     r = TlogReader(data, gap_s=0.5, clock_jump_s=60.0)
@@ -170,8 +172,34 @@ def test_clock_jumps_and_gaps_are_counted_and_replay_time_is_monotonic(tmp_path,
     assert len(t) == len(stamps)
     assert r.stats.gaps == 1  # the 2 s silence; the forward jump is replayed as gap_s, not counted twice
     assert r.stats.clock_jumps == 2
+    assert r.stats.late == N - 1  # the step is seen at its N-th record; until then they are late
     assert np.all(np.diff(t) >= 0)  # the jumps are all far beyond back_tolerance_s
-    assert r.stats.log_duration_s == pytest.approx(2.030 + 0.002 + 0.5, abs=1e-6)
+    # after the step the clock follows the new stamps: 2 ms more, then the forward jump as gap_s
+    assert r.stats.log_duration_s == pytest.approx(2.030 + (back[-1] - back[N - 1]) / 1e6 + 0.5, abs=1e-6)
+
+
+def test_out_of_order_records_are_late_not_a_longer_log(engine):
+    """A shuffled file: every stamp present, in random order. The replay clock is the newest
+    stamp so far; out-of-order records neither move it back nor stretch it."""
+    mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    rng = np.random.default_rng(3)
+    stamps = rng.permutation(np.arange(4000) * 25_000)  # 100 s at 40 Hz, shuffled
+    data = b"".join(struct.pack(">Q", T0_US + int(s)) + bytes(mav2.MAVLink_attitude_message(i, 0, 0, 0, 0, 0, 0).pack(mav))
+                    for i, s in enumerate(stamps))
+    r = TlogReader(data)
+    t = np.array([t for t, _ in r])
+    assert len(t) == len(stamps) and np.all(t[1:] >= np.maximum.accumulate(t)[:-1] - 0.1 - 1e-6)
+    assert r.stats.log_duration_s <= 100.0 and r.stats.late > 3000
+    assert r.stats.clock_jumps <= 2  # a forward step beyond clock_jump_s early on, at most
+    # a few stray late records in a steady stream: late, the stream's stamps kept exactly
+    good = [k * 10_000 for k in range(50)]
+    stamps = good[:20] + [5_000, 15_000, 2_000] + good[20:]
+    data = b"".join(struct.pack(">Q", T0_US + s) + bytes(mav2.MAVLink_attitude_message(i, 0, 0, 0, 0, 0, 0).pack(mav))
+                    for i, s in enumerate(stamps))
+    r = TlogReader(data)
+    got = [t for t, _ in r]
+    assert got[:20] + got[23:] == [(T0_US + s) / 1e6 for s in good] and got[20:23] == [got[19]] * 3
+    assert (r.stats.late, r.stats.clock_jumps, r.stats.log_duration_s) == (3, 0, pytest.approx(0.49, abs=1e-6))
 
 
 def test_small_backward_steps_are_kept_as_stamped(engine):
@@ -484,3 +512,76 @@ def test_garbled_but_crc_valid_values_never_crash_the_replay(tmp_path):
         out = replay_file(path, overrides={"controller": "cascade", "output": output}, rate_hz=50.0)
         assert out["messages"] > len(frames)
         assert out["commands"] + out["tick_errors"] > 0
+
+
+def test_replay_of_a_shuffled_log_is_bounded_by_its_data(tmp_path):
+    """The records of an autopilot's log in random order, ticked at 100 Hz: the ticks are
+    those of the log's span at most, not of a clock unwrapped into hours."""
+    from sitl_ctl.replay.engine import replay_file, synthetic_tlog
+
+    path = tmp_path / "ap.tlog"
+    synthetic_tlog(path, 20.0)
+    frames, _ = _records(path.read_bytes())
+    order = np.random.default_rng(5).permutation(len(frames))
+    shuffled = tmp_path / "shuffled.tlog"
+    shuffled.write_bytes(b"".join(frames[k] for k in order))
+    out = replay_file(shuffled, ticks="rate", rate_hz=100.0)
+    assert out["messages"] == len(frames) and out["reader"]["late"] > len(frames) // 2
+    assert out["log_duration_s"] <= 20.0 and out["ticks"] <= 2001
+
+
+def test_replay_ticks_stop_in_a_silence_of_the_vehicle(tmp_path):
+    """rate mode: a vehicle silent for 50 s (under clock_jump_s, so no clock jump) gets no
+    ticks in between: the ticks are bounded by the data present."""
+    from sitl_ctl.replay.engine import replay_file, synthetic_tlog
+
+    a, b = tmp_path / "a.tlog", tmp_path / "b.tlog"
+    synthetic_tlog(a, 2.0)
+    synthetic_tlog(b, 2.0)
+    fa, _ = _records(a.read_bytes())
+    fb, _ = _records(b.read_bytes())
+    late = [struct.pack(">Q", struct.unpack(">Q", f[:8])[0] + 52_000_000) + f[8:] for f in fb]
+    joined = tmp_path / "joined.tlog"
+    joined.write_bytes(b"".join(fa + late))
+    out = replay_file(joined, ticks="rate", rate_hz=100.0)
+    assert out["reader"]["clock_jumps"] == 0 and out["log_duration_s"] > 50.0
+    assert out["ticks"] <= 2 * (200 + 51) and out["ticks_skipped"] > 4900
+
+
+@pytest.mark.parametrize("content", [b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 40, bytes(20000),
+                                     np.random.default_rng(1).integers(0, 256, 50000, dtype=np.uint8).tobytes()])
+def test_replay_refuses_a_file_without_a_mavlink_frame(tmp_path, content):
+    from click.testing import CliRunner
+
+    from sitl_ctl.cli import main
+
+    p = tmp_path / "not.tlog"
+    p.write_bytes(content)
+    for extra in ([], ["--compare-pymavlink"], ["--ticks", "rate", "--rate", "100"]):
+        r = CliRunner().invoke(main, ["replay", str(p), *extra])
+        assert r.exit_code == 1 and "no MAVLink frame" in r.output and "Traceback" not in r.output
+
+
+def test_replay_reports_progress_on_long_files(tmp_path):
+    from sitl_ctl.replay.engine import replay_file, synthetic_tlog
+
+    path = tmp_path / "ap.tlog"
+    synthetic_tlog(path, 5.0)
+    seen = []
+    out = replay_file(path, ticks="rate", rate_hz=100.0, progress=seen.append, progress_every_s=0.0)
+    assert len(seen) >= out["messages"] // 1024 - 1 and seen
+    fr = [p["fraction"] for p in seen]
+    assert all(0.0 < f <= 1.0 for f in fr) and fr == sorted(fr)
+    assert [p["messages"] for p in seen] == sorted(p["messages"] for p in seen)
+
+
+def _records(buf: bytes):
+    """Split a clean tlog into its records (stamp + frame bytes)."""
+    r = TlogReader(buf, types=None)
+    out, i = [], 0
+    for _t, m in r:
+        n = 8 + len(m.get_msgbuf())
+        out.append(buf[i:i + n])
+        i += n
+    assert i == len(buf)
+    return out, r.stats

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import click
@@ -13,6 +14,18 @@ from sitl_ctl.outpaths import jsonable
 from sitl_ctl.replay.engine import ReplayError, replay_file
 from sitl_ctl.replay.tlog import pymavlink_parse_rate
 from sitl_ctl.runtime.outputs import OutputMode
+
+
+def _progress_line(p: dict) -> None:
+    """A progress line on stderr every few seconds of a long replay (rewritten on a terminal)."""
+    _progress_line.shown = True
+    text = (f"replay: {100 * p['fraction']:.0f}% of the file, {p['messages']:,} messages, {p['ticks']:,} ticks, "
+            f"{p['wall_s']:.0f} s")
+    sys.stderr.write("\r\x1b[2K" + text if sys.stderr.isatty() else text + "\n")
+    sys.stderr.flush()
+
+
+_progress_line.shown = False
 
 
 @click.command("replay", epilog=trajectory_epilog())
@@ -69,7 +82,8 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
         overrides.update(trajectory=trajectory.name, trajectory_kw=dict(trajectory.kwargs))
     try:
         res = replay_file(tlog, overrides=overrides, ticks=ticks, rate_hz=rate_hz,
-                          keep_log=plot_dir is not None or save_path is not None, session=session)
+                          keep_log=plot_dir is not None or save_path is not None, session=session,
+                          progress=_progress_line)
     except ReplayError as exc:
         raise click.ClickException(str(exc)) from None
     except ValueError as exc:  # bad option values caught by the pipeline's own checks
@@ -81,9 +95,8 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
     out = Report(json_path)
     log = res.pop("_runlog", None)
     r = res["reader"]
-    if res["messages"] == 0:
-        raise click.ClickException(f"{tlog}: no MAVLink frame in {r['skipped_bytes']} bytes: not a telemetry log "
-                                   "(a tlog as MAVProxy or sitl-ctl fly writes it)")
+    if _progress_line.shown and sys.stderr.isatty():
+        sys.stderr.write("\n")
     out.echo(f"{tlog}: {res['messages']} messages over {res['log_duration_s']:.1f} s of log, "
              f"replayed in {res['wall_s']:.3f} s ({res['realtime_factor'] or 0:.0f}x real time, "
              f"{res['msgs_per_s'] or 0:,.0f} msg/s; first tick {res['first_tick_s'] * 1e3:.0f} ms "
@@ -93,12 +106,13 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
     # A pause in the recording (a lockstep vehicle waiting for a first-run compile, a link
     # outage) is timing, not damage: nothing in the file is wrong.
     out.echo(f"  timing: gaps {r['gaps']} (max {r['max_gap_s']:.3f} s), "
-             f"clock jumps {r['clock_jumps']}")
+             f"clock jumps {r['clock_jumps']}, late records {r['late']} (out of order, replayed at the newest stamp)")
     for name, d in res["derived_streams"].items():
         if isinstance(d, dict):
             out.echo(f"  {name} derived from {d['from']} ({d['messages']} messages): the log has no {name}")
     out.echo(f"  ticks ({res['ticks_mode']}): {res['commands']} commands produced, {res['tick_errors']} ticks "
-               f"not run" + (f" (first: {res['first_tick_error']})" if res["first_tick_error"] else ""))
+             f"not run" + (f" (first: {res['first_tick_error']})" if res["first_tick_error"] else "")
+             + (f", {res['ticks_skipped']} skipped in silences of the vehicle" if res["ticks_skipped"] else ""))
     if res["message_errors"]:
         out.echo(f"  {res['message_errors']} messages the pipeline could not take (first: {res['first_message_error']})")
     if res["ticks_mode"] == "recorded" and res["recorded_commands"] == 0:

@@ -37,7 +37,7 @@ import struct
 import time
 from dataclasses import fields as dc_fields
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import click
 import numpy as np
@@ -89,6 +89,11 @@ def _pipeline_section(data: Any) -> dict | None:
     if {"controller", "output"} & set(data):
         return {k: v for k, v in data.items() if k in known}
     return None
+
+
+def has_frame(buf: bytes) -> bool:
+    """Whether the bytes hold at least one CRC-valid tlog record."""
+    return next(iter(TlogReader(buf)), None) is not None
 
 
 def detect_vehicle(buf: bytes, scan_bytes: int = 4 << 20) -> tuple[int, int] | None:
@@ -281,8 +286,16 @@ def _f32(msg, mav):
 
 def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None, ticks: str = "auto",
                 rate_hz: float | None = None, keep_log: bool = False, gap_s: float = 0.5,
-                clock_jump_s: float = 60.0, session: str | Path | None = None) -> dict[str, Any]:
-    """Replay one tlog; returns the JSON summary (and ``_runlog`` when ``keep_log``)."""
+                clock_jump_s: float = 60.0, session: str | Path | None = None,
+                progress: Callable[[dict], None] | None = None, progress_every_s: float = 2.0) -> dict[str, Any]:
+    """Replay one tlog; returns the JSON summary (and ``_runlog`` when ``keep_log``).
+
+    A file without a single MAVLink frame is refused (``ReplayError``) before any work.
+    ``progress``, when given, is called about every ``progress_every_s`` of wall time with
+    ``{"fraction", "messages", "ticks", "wall_s"}`` (fraction: of the file's bytes read).
+    In ``rate`` mode no tick runs more than ``gap_s`` after the newest vehicle message: the
+    ticks are bounded by the data present (a silence is skipped, ``ticks_skipped`` counts it).
+    """
     from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, TickError, is_command
 
     path = Path(path)
@@ -290,6 +303,9 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
         data = path.read_bytes()
     except OSError as exc:
         raise ReplayError(f"cannot read {path}: {exc}") from None
+    if not has_frame(data):
+        raise ReplayError(f"{path}: no MAVLink frame in its {len(data)} bytes: not a telemetry log "
+                          "(a tlog as MAVProxy or sitl-ctl fly writes it)")
     # wall_s: everything from here (the scans for the session's shape, building the
     # pipeline, the replay itself), the file read from disk excepted
     wall0 = time.perf_counter()
@@ -434,18 +450,37 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
     on_message = pipeline.on_message
     rate_mode = ticks == "rate"
     next_tick_s = math.inf  # rate mode: armed once the pipeline is ready
+    t_vehicle_last = -math.inf  # rate mode: the newest vehicle message (replay clock)
+    skipped = 0
+    n_bytes = max(len(data), 1)
+    t_report = time.perf_counter()
     for t, msg in reader:
         n_msgs += 1
+        if progress is not None and not n_msgs & 1023:
+            now = time.perf_counter()
+            if now - t_report >= progress_every_s:
+                t_report = now
+                progress({"fraction": reader.position / n_bytes, "messages": n_msgs,
+                          "ticks": produced + tick_errors, "wall_s": now - wall0})
         if msg._header.srcSystem == target:
             n_vehicle += 1
             if rate_mode:
                 # Ticks due before this message run first: a tick at T sees every message
                 # stamped at or before T, none after (as a live loop ticking at T would).
                 while t > next_tick_s:
-                    do_tick(next_tick_s)
-                    k_tick += 1
+                    if next_tick_s > t_vehicle_last + gap_s:  # a silence: no data to tick on
+                        k_new = max(k_tick + 1, -(-(int(round(t * 1e6)) - t0_tick_us) // period_us))
+                        while (t0_tick_us + (k_new - 1) * period_us) / 1e6 >= t and k_new - 1 > k_tick:
+                            k_new -= 1  # the first tick at or after t (float-exact)
+                        skipped += k_new - k_tick
+                        k_tick = k_new
+                    else:
+                        do_tick(next_tick_s)
+                        k_tick += 1
                     next_tick_us = t0_tick_us + k_tick * period_us
                     next_tick_s = next_tick_us / 1e6
+                if t > t_vehicle_last:
+                    t_vehicle_last = t
             try:
                 on_message(t, msg)
                 mt = msg._type
@@ -476,6 +511,7 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
                 compare(msg, last_ours, t)
     if rate_mode and next_tick_us is not None:
         last = reader.stats.last_t_s if reader.stats.last_t_s is not None else -math.inf
+        last = min(last, t_vehicle_last + gap_s)
         while next_tick_s <= last:  # the ticks at the log's last stamp
             do_tick(next_tick_s)
             k_tick += 1
@@ -513,6 +549,7 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
         "never_ready": (produced + tick_errors == 0 and ticks == "rate"),
         "pipeline_needs": _NEEDS.get(config.estimator),
         "ticks": produced + tick_errors,
+        "ticks_skipped": skipped,
         "reader": st.to_dict(),
     }
     if log is not None:

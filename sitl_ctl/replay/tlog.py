@@ -23,18 +23,25 @@ Damage is counted, never fatal (``TlogStats``):
 * ``truncated``    the last record runs past the end of the file (a log cut mid-write);
 * ``unknown``      a well-formed frame of a message id the dialect does not know (its CRC
   cannot be checked; it is skipped, not decoded);
-* ``gaps``         stamps more than ``gap_s`` apart; ``clock_jumps`` stamps going back by
-  more than ``back_tolerance_s``, or forward by more than ``clock_jump_s`` (a wall-clock
-  step, not a silence); ``out_of_order`` stamps going back by less (a fly tlog stamps each
-  command with its tick's wake time, a little before the messages read in that tick):
-  those are delivered exactly as stamped.
+* ``gaps``         stamps more than ``gap_s`` apart;
+* ``out_of_order`` stamps going back by less than ``back_tolerance_s`` (a fly tlog stamps
+  each command with its tick's wake time, a little before the messages read in that tick):
+  those are delivered exactly as stamped;
+* ``late``         a record stamped further back than that: out of order (a shuffled or
+  merged file), delivered at the newest stamp so far (no time passing) -- it neither moves
+  the clock back nor, once the stream goes on, stretches the log;
+* ``clock_jumps``  the clock itself stepped: forward by more than ``clock_jump_s`` (a
+  wall-clock step, not a silence), or back, seen as ``CLOCK_STEP_RECORDS`` late records in
+  a row that follow each other as a stream does (each within -``back_tolerance_s`` ..
+  ``gap_s`` of the one before): the replay clock then follows the new stamps.
 
 ``bad_frames`` = bad_crc + resyncs + truncated. Time: ``t_s = t_us / 1e6`` exactly (the
 runtime stamps its ticks with that same expression, the determinism rule in
 ``sitl_ctl.runtime.loop``), except that after a clock jump the stamps are shifted by a whole
 number of microseconds so the replay clock never runs back by more than
 ``back_tolerance_s`` nor leaps hours ahead: a backward jump is replayed as no time passing,
-a forward jump as ``gap_s``.
+a forward jump as ``gap_s``. The replay clock's span is therefore bounded by the span of
+the stamps present, whatever their order.
 """
 from __future__ import annotations
 
@@ -64,6 +71,7 @@ HEADER_V2 = 10  # magic, len, incompat, compat, seq, sysid, compid, msgid (3 byt
 SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
 RESYNC_WINDOW_S = 3 * 24 * 3600.0  # as pymavlink's mavlogfile.scan_timestamp
+CLOCK_STEP_RECORDS = 8  # late records in a stream-like row that make a backward clock step
 _TS = struct.Struct(">Q")
 
 
@@ -98,6 +106,7 @@ class TlogStats:
     max_gap_s: float = 0.0
     clock_jumps: int = 0
     out_of_order: int = 0  # stamps up to back_tolerance_s before the newest one (kept as stamped)
+    late: int = 0  # stamps further back, not a clock step: delivered at the newest stamp
     first_t_s: float | None = None
     last_t_s: float | None = None
     by_type: dict[str, int] = field(default_factory=dict)
@@ -236,6 +245,7 @@ class TlogReader:
             raise ValueError(f"engine must be auto, jit or python, got {engine!r}")
         self.engine = ("jit" if JIT_ENABLED else "python") if engine == "auto" else engine
         self.stats = TlogStats(bytes=len(self.buf))
+        self.position = 0  # bytes of the file read so far (for progress reports)
         self._names = {mid: cls.msgname for mid, cls in self.dialect.mavlink_map.items()}
 
     # -- frame scanning -------------------------------------------------------------------
@@ -317,7 +327,8 @@ class TlogReader:
         counts = np.zeros(extra.shape[0], dtype=np.int64)
         state = np.zeros(_N_STATE, dtype=np.int64)
         prm = np.array([int(round(self.gap_s * 1e6)), int(round(self.clock_jump_s * 1e6)),
-                        int(round(self.back_tolerance_s * 1e6)), int(RESYNC_WINDOW_S * 1e6)], dtype=np.int64)
+                        int(round(self.back_tolerance_s * 1e6)), int(RESYNC_WINDOW_S * 1e6), CLOCK_STEP_RECORDS],
+                       dtype=np.int64)
         cap = 4096
         o = [np.zeros(cap, dtype=np.int64) for _ in range(7)]
         dec = self._dec.decode
@@ -325,6 +336,7 @@ class TlogReader:
         try:
             while state[_S_DONE] == 0:
                 k = _k_scan(buf, extra, want, counts, state, prm, *o)
+                self.position = int(state[_S_I])
                 if k:
                     starts, ends, hdrs, plens, sigs, ts, ids = (a[:k].tolist() for a in o)
                     for j in range(k):
@@ -337,6 +349,7 @@ class TlogReader:
             st_.gaps += st[_S_GAPS]
             st_.clock_jumps += st[_S_JUMPS]
             st_.out_of_order += st[_S_BACK]
+            st_.late += st[_S_LATE]
             st_.max_gap_s = max(st_.max_gap_s, st[_S_MAX_GAP] / 1e6)
             st_.bad_crc += st[_S_BAD_CRC]
             st_.resyncs += st[_S_RESYNCS]
@@ -374,7 +387,8 @@ class TlogReader:
         offset_us = 0  # added to raw stamps after clock jumps (whole microseconds)
         last_raw: int | None = None
         last_t = 0  # newest replay-clock stamp so far (us)
-        frames = gaps = jumps = back = 0
+        run_n = run_raw = 0  # the row of late records so far (a backward clock step at CLOCK_STEP_RECORDS)
+        frames = gaps = jumps = back = late = 0
         max_gap_us = 0
         first_t_us: int | None = None
         i = 0
@@ -432,33 +446,46 @@ class TlogReader:
                 end, hdr, plen, sig, msgid = r
                 raw = min(unpack_ts(buf, i)[0], _STAMP_MAX)  # as the kernel: no overflow
                 # Clock bookkeeping on the replay clock.
+                t_us = raw + offset_us
                 if last_raw is not None:
-                    dt = raw + offset_us - last_t
-                    if dt < 0:
-                        if dt < -back_us:
+                    dt = t_us - last_t
+                    if dt < -back_us:
+                        # Further back than a tick's wake time: out of order, or the clock
+                        # stepped back. A step is a row of such records that follow each
+                        # other as a stream does; until then each is late.
+                        run_n = run_n + 1 if (run_n and -back_us <= raw - run_raw <= gap_us) else 1
+                        run_raw = raw
+                        if run_n >= CLOCK_STEP_RECORDS:
                             jumps += 1  # the clock stepped back: replay it as no time passing
                             offset_us = last_t - raw
+                            run_n = 0
                         else:
+                            late += 1
+                        t_us = last_t  # no time passing
+                    else:
+                        run_n = 0
+                        if dt < 0:
                             # A record stamped a little before the previous one (a fly tlog
                             # stamps its commands with the tick's wake time, before the
                             # messages read in that tick): kept as stamped, only counted.
                             back += 1
-                        dt = 0
-                    elif dt > jump_us:
-                        jumps += 1  # stepped forward: replay it as a gap of gap_s
-                        offset_us = last_t + gap_us - raw
-                        dt = gap_us
-                    if dt > max_gap_us:
-                        max_gap_us = dt
-                    if dt > gap_us:
-                        gaps += 1
+                            dt = 0
+                        elif dt > jump_us:
+                            jumps += 1  # stepped forward: replay it as a gap of gap_s
+                            offset_us = last_t + gap_us - raw
+                            dt = gap_us
+                            t_us = raw + offset_us
+                        if dt > max_gap_us:
+                            max_gap_us = dt
+                        if dt > gap_us:
+                            gaps += 1
                 else:
                     first_t_us = raw
-                t_us = raw + offset_us
                 last_raw = raw
                 if t_us > last_t:
                     last_t = t_us
                 frames += 1
+                self.position = end
                 if msgid < 65536:
                     counts[msgid] += 1
                     if want[msgid]:
@@ -473,6 +500,7 @@ class TlogReader:
             st.gaps += gaps
             st.clock_jumps += jumps
             st.out_of_order += back
+            st.late += late
             st.max_gap_s = max(st.max_gap_s, max_gap_us / 1e6)
             if first_t_us is not None:
                 if st.first_t_s is None:
@@ -491,8 +519,9 @@ class TlogReader:
 # frames to decode and returns when they are full or the file ends; TlogReader decodes
 # those in Python and calls it again. Frames not wanted are only counted.
 _S_I, _S_HAVE, _S_LAST_RAW, _S_LAST_T, _S_OFFSET, _S_FRAMES, _S_GAPS, _S_JUMPS, _S_BACK, \
-    _S_MAX_GAP, _S_FIRST, _S_BAD_CRC, _S_RESYNCS, _S_TRUNC, _S_UNKNOWN, _S_SKIPPED, _S_DONE = range(17)
-_N_STATE = 17
+    _S_MAX_GAP, _S_FIRST, _S_BAD_CRC, _S_RESYNCS, _S_TRUNC, _S_UNKNOWN, _S_SKIPPED, _S_DONE, \
+    _S_LATE, _S_RUN_N, _S_RUN_RAW = range(20)
+_N_STATE = 20
 _STAMP_MAX = 1 << 53  # stamps are clamped here: a corrupt one cannot overflow the clock sums
 
 
@@ -570,7 +599,7 @@ def _k_resync(buf, i, n, extra, have_last, last_raw, window_us):
 def _k_scan(buf, extra, want, counts, st, prm, o_start, o_end, o_hdr, o_plen, o_sig, o_t, o_id):
     """Walk from st[_S_I]; write wanted frames to o_*; return how many were written."""
     n = buf.shape[0]
-    gap_us, jump_us, back_us, window_us = prm[0], prm[1], prm[2], float(prm[3])
+    gap_us, jump_us, back_us, window_us, step_run = prm[0], prm[1], prm[2], float(prm[3]), prm[4]
     cap = o_start.shape[0]
     k_out = 0
     i = st[0]
@@ -599,28 +628,40 @@ def _k_scan(buf, extra, want, counts, st, prm, o_start, o_end, o_hdr, o_plen, o_
             i = j
             continue
         raw = _k_stamp(buf, i)
+        t_us = raw + st[4]
         if st[1] != 0:
-            dt = raw + st[4] - st[3]
-            if dt < 0:
-                if dt < -back_us:
+            dt = t_us - st[3]
+            if dt < -back_us:  # late, or a backward clock step (see TlogReader._iter_python)
+                if st[18] != 0 and -back_us <= raw - st[19] <= gap_us:
+                    st[18] += 1
+                else:
+                    st[18] = 1
+                st[19] = raw
+                if st[18] >= step_run:
                     st[7] += 1
                     st[4] = st[3] - raw
+                    st[18] = 0
                 else:
+                    st[17] += 1
+                t_us = st[3]
+            else:
+                st[18] = 0
+                if dt < 0:
                     st[8] += 1
-                dt = 0
-            elif dt > jump_us:
-                st[7] += 1
-                st[4] = st[3] + gap_us - raw
-                dt = gap_us
-            if dt > st[9]:
-                st[9] = dt
-            if dt > gap_us:
-                st[6] += 1
+                    dt = 0
+                elif dt > jump_us:
+                    st[7] += 1
+                    st[4] = st[3] + gap_us - raw
+                    dt = gap_us
+                    t_us = raw + st[4]
+                if dt > st[9]:
+                    st[9] = dt
+                if dt > gap_us:
+                    st[6] += 1
         else:
             st[1] = 1
             st[10] = raw
             st[3] = raw
-        t_us = raw + st[4]
         st[2] = raw
         if t_us > st[3]:
             st[3] = t_us
