@@ -40,6 +40,7 @@ import os
 import select
 import socket
 import struct
+import sys
 import time
 from collections import deque
 from contextlib import contextmanager
@@ -50,10 +51,21 @@ from typing import Callable, Iterable
 from sitl_ctl.replay.tlog import TlogWriter
 
 os.environ["MAVLINK20"] = "1"  # before mavutil is imported anywhere: MAVLink 2 framing
-from pymavlink import mavutil  # noqa: E402
+os.environ.setdefault("MAVLINK_DIALECT", "ardupilotmega")  # mavutil's dialect when it is imported
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-mavutil.set_dialect("ardupilotmega")
+# pymavlink.mavutil (its connection classes, ~0.3 s to import) is needed only for the mode
+# names of a heartbeat: imported when a Link is made (never in the receive path), so that
+# reading a tlog does not pay for it. Imported after this point it takes the v2
+# ardupilotmega dialect by itself (the two variables above); imported before, it is set here.
+if "pymavlink.mavutil" in sys.modules:
+    sys.modules["pymavlink.mavutil"].set_dialect("ardupilotmega")
+
+
+def _mavutil():
+    from pymavlink import mavutil
+
+    return mavutil
 
 MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 
@@ -141,7 +153,7 @@ def vehicle_info_from_heartbeat(msg, t_s: float) -> VehicleInfo:
     else:
         autopilot = "other"
     try:
-        mode_name = mavutil.mode_string_v10(msg)
+        mode_name = _mavutil().mode_string_v10(msg)
     except Exception:  # pymavlink's tables do not cover every type/mode pair
         mode_name = f"MODE({msg.custom_mode})"
     return VehicleInfo(
@@ -584,6 +596,7 @@ class Link:
             raise LinkError(f"source_system must be 1..255, got {source_system}")
         if not 0 <= int(source_component) <= 255:
             raise LinkError(f"source_component must be 0..255, got {source_component}")
+        _mavutil()  # the heartbeat's mode names, loaded before the first message arrives
         self.url = url
         self._t = transport
         self.mav = mavlink.MAVLink(None, srcSystem=int(source_system), srcComponent=int(source_component))
