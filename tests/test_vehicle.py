@@ -462,6 +462,11 @@ def test_embedded_vehicle_subprocess_and_settings():
         params = read_ardupilot_params(link)
         assert {"ANGLE_MAX", "RCMAP_ROLL", "RC1_MIN", "RC4_REVERSED", "MOT_THST_HOVER"} <= set(params)
         assert AnglesSettings.from_params(params).stick_map == StickMap.from_settings(s)
+        import asyncio
+
+        from sitl_ctl.link.params import read_ardupilot_params_async
+
+        assert asyncio.run(read_ardupilot_params_async(link)) == params  # the session's path reads the same
         assert ParamClient(link).set("GUID_OPTIONS", 8, M.MAV_PARAM_TYPE_INT32) == 8.0
         assert link.set_mode(2).accepted
         assert link.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == 2, 3.0) is not None

@@ -59,7 +59,9 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
     On a `sitl-ctl fly` tlog the replayed commands are compared with the recorded ones (they
     are equal when nothing is overridden). On an autopilot's own log it answers "what would
     this controller have commanded", with the autopilot's attitude beside ours. Damaged
-    frames, gaps and clock jumps are counted and skipped, never fatal.
+    frames, gaps and clock jumps are counted and skipped, never fatal; records out of time
+    order are replayed at the newest stamp (counted as late), and a file without a single
+    MAVLink frame is refused (exit status 1). A long replay shows its progress on stderr.
 
     Examples:
 
