@@ -13,6 +13,11 @@ One run measures, in order:
 * ``replay``       ``sitl-ctl replay``'s throughput on a synthetic 10-minute tlog (written to
   a temp dir) in messages/s and × real time, beside pymavlink's own raw parse rate of the
   same file, and their ratio;
+* ``replay_sitl``  ``sitl-ctl replay`` of the recorded ArduCopter SITL flight of a source
+  checkout (tests/data) with 100 Hz ticks (``--ticks rate``), × real time;
+* ``startup``      what a user of the command line feels: the wall time of ``sitl-ctl
+  --help`` and of a whole ``sitl-ctl replay`` of a 2 s ``fly`` log, fresh processes, median
+  of three;
 * ``attitude``     accuracy, not speed: the ECF's roll/pitch/yaw RMS against SIMSTATE on the
   recorded ArduCopter SITL flight of a source checkout (``replay.accuracy``), EKF3 beside;
 * ``loop``         the runtime loop's achieved rate and jitter at 200 and 400 Hz against
@@ -45,6 +50,10 @@ GOALS = {
     "sim": (">=", 50.0, "× real time"),
     "replay_rt": (">=", 100.0, "× real time"),
     "replay_ratio": (">=", 0.5, "of pymavlink raw parse"),
+    "tick": ("<=", 50.0, "µs median, bytes to bytes"),
+    "replay_sitl": (">=", 200.0, "× real time, 100 Hz ticks"),
+    "help_s": ("<=", 0.3, "s"),
+    "replay_fly_s": ("<=", 0.5, "s, whole command"),
     "loop_rate": (">=", 399.0, "Hz at 400 Hz"),
     "loop_jitter": ("<", 0.5, "ms p99 jitter"),
     "loop_overruns": ("==", 0, "overruns"),
@@ -307,6 +316,45 @@ def bench_replay(minutes: float, workdir: Path) -> dict[str, Any]:
             "pipeline_share_of_wall": (1.0 - reader_wall / res["wall_s"]) if res["wall_s"] > 0 else None}
 
 
+def bench_replay_sitl() -> dict[str, Any]:
+    """``replay_file`` of the ArduCopter SITL flight (a real autopilot's tlog) at 100 Hz
+    ticks, after a first replay that loads the compiled kernels."""
+    from sitl_ctl.replay.engine import replay_file
+
+    if not SITL_LOG.exists():
+        raise FileNotFoundError(f"{SITL_LOG} (test data of a source checkout)")
+    replay_file(SITL_LOG, ticks="rate", rate_hz=100.0)
+    t0 = time.perf_counter()
+    res = replay_file(SITL_LOG, ticks="rate", rate_hz=100.0)
+    wall = time.perf_counter() - t0
+    return {"log": SITL_LOG.name, "log_duration_s": res["log_duration_s"], "messages": res["messages"],
+            "ticks": res["ticks"], "wall_s": wall, "realtime_factor": res["log_duration_s"] / wall,
+            "per_tick_us": 1e6 * wall / max(res["ticks"], 1)}
+
+
+def bench_startup(workdir: Path, repeats: int = 3) -> dict[str, Any]:
+    """Wall time of whole commands in fresh processes: ``sitl-ctl --help``, and ``sitl-ctl
+    replay`` of a 2 s ``fly`` log (flown first, lockstep on the embedded vehicle)."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "sitl_ctl.cli"]
+
+    def timed(args) -> float:
+        t0 = time.perf_counter()
+        subprocess.run(cmd + args, check=True, capture_output=True, timeout=600)
+        return time.perf_counter() - t0
+
+    log_dir = workdir / "startup_fly"
+    subprocess.run(cmd + ["fly", "--duration", "2", "--log-dir", str(log_dir)], check=True, capture_output=True,
+                   timeout=600)
+    tlog = str(next(log_dir.glob("*.tlog")))
+    timed(["replay", tlog])  # bytecode and kernel caches warm, as after any first run
+    helps = sorted(timed(["--help"]) for _ in range(repeats))
+    replays = sorted(timed(["replay", tlog]) for _ in range(repeats))
+    return {"help_s": helps[repeats // 2], "replay_fly_s": replays[repeats // 2], "repeats": repeats,
+            "help_all_s": helps, "replay_fly_all_s": replays}
+
+
 def bench_loops(seconds: float) -> dict[str, Any]:
     """``sitl_ctl.runtime.fly.bench_loop`` (runtime helper): a wall-clock fly session against
     the embedded vehicle at each rate, its loop summary."""
@@ -323,7 +371,11 @@ def bench_loops(seconds: float) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------
 
 
-def run_bench(quick: bool = False, loop_seconds: float | None = None, echo: Callable[[str], None] = lambda s: None) -> dict:
+SECTIONS = ("controllers", "estimator", "tick", "sim", "replay", "replay_sitl", "startup", "attitude", "loop")
+
+
+def run_bench(quick: bool = False, loop_seconds: float | None = None, echo: Callable[[str], None] = lambda s: None,
+              only: tuple[str, ...] | None = None) -> dict:
     n_ctl = 300 if quick else 5000
     n_est = 2000 if quick else 20000
     sim_s = 2.0 if quick else 20.0
@@ -339,10 +391,14 @@ def run_bench(quick: bool = False, loop_seconds: float | None = None, echo: Call
             ("tick", lambda: bench_tick(n_ctl)),
             ("sim", lambda: bench_sim(sim_s, 0.1 if quick else 1.0)),
             ("replay", lambda: bench_replay(replay_min, Path(tmp))),
+            ("replay_sitl", bench_replay_sitl),
+            ("startup", lambda: bench_startup(Path(tmp))),
             ("attitude", bench_attitude),
             ("loop", lambda: bench_loops(loop_s)),
         ]
         for name, fn in steps:
+            if only is not None and name not in only:
+                continue
             echo(f"  measuring {name} ...")
             t0 = time.perf_counter()
             result[name] = _guard(fn)
@@ -369,6 +425,10 @@ def check_goals(r: dict) -> dict[str, dict]:
         "sim": _get(r, "sim", "sampled", "realtime_factor"),
         "replay_rt": _get(r, "replay", "realtime_factor"),
         "replay_ratio": _get(r, "replay", "ratio_to_pymavlink"),
+        "tick": _get(r, "tick", "median_us"),
+        "replay_sitl": _get(r, "replay_sitl", "realtime_factor"),
+        "help_s": _get(r, "startup", "help_s"),
+        "replay_fly_s": _get(r, "startup", "replay_fly_s"),
         "loop_rate": _get(r, "loop", "400", "rate_hz_achieved"),
         "loop_jitter": _get(r, "loop", "400", "jitter_p99_ms"),
         "loop_overruns": _get(r, "loop", "400", "overruns"),
@@ -445,7 +505,8 @@ def format_table(r: dict) -> str:
     if na(t):
         row("whole tick (decode→estimate→control→encode)", "—", note="  " + na(t))
     else:
-        row("whole tick, bytes to bytes (median / p99)", f"{_fmt(t.get('median_us'))} / {_fmt(t.get('p99_us'))} µs")
+        row("whole tick, bytes to bytes (median / p99)", f"{_fmt(t.get('median_us'))} / {_fmt(t.get('p99_us'))} µs",
+            "tick")
         pm = t.get("parts_median_us", {})
         row("  parse / on_message / tick / pack", " / ".join(_fmt(pm.get(k)) for k in ("parse", "on_message", "tick", "encode")) + " µs")
     s = r.get("sim", {})
@@ -467,6 +528,19 @@ def format_table(r: dict) -> str:
         row("  our tlog reader alone, same file", f"{_fmt(rp.get('reader_only_msgs_per_s'), 0)} msg/s")
         row("  share of replay time in the pipeline", f"{100 * (rp.get('pipeline_share_of_wall') or 0):.0f} %")
         row("replay / pymavlink", f"{_fmt(rp.get('ratio_to_pymavlink'), 2)}", "replay_ratio")
+    rs = r.get("replay_sitl", {})
+    if na(rs) or not rs:
+        row("replay of the ArduCopter SITL tlog, 100 Hz", "—", "replay_sitl", "  " + (na(rs) or "not run"))
+    else:
+        row(f"replay of the ArduCopter SITL tlog ({rs['log_duration_s']:.0f} s), 100 Hz",
+            f"{_fmt(rs.get('realtime_factor'))} × real time", "replay_sitl")
+        row("  per tick, messages included", f"{_fmt(rs.get('per_tick_us'))} µs")
+    su = r.get("startup", {})
+    if na(su) or not su:
+        row("sitl-ctl --help", "—", "help_s", "  " + (na(su) or "not run"))
+    else:
+        row("sitl-ctl --help, whole command (median)", f"{su['help_s']:.2f} s", "help_s")
+        row("sitl-ctl replay of a 2 s fly log (median)", f"{su['replay_fly_s']:.2f} s", "replay_fly_s")
     at = r.get("attitude", {})
     if na(at) or not at:
         row("ECF attitude vs SIMSTATE, ArduCopter SITL log", "—", "attitude_tilt", "  " + (na(at) or "not run"))
@@ -502,9 +576,11 @@ def format_table(r: dict) -> str:
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write every figure measured as JSON to this file ('-': stdout, the table then to stderr).")
 @click.option("--quick", is_flag=True, help="Short runs (seconds, not minutes): rough figures, for a smoke check.")
+@click.option("--only", default=None, metavar="SECTIONS",
+              help="Comma-separated sections to run (default all): " + ", ".join(SECTIONS) + ".")
 @click.option("--loop-seconds", type=click.FloatRange(min=0.5), default=None,
               help="Seconds per loop-rate test (default 60, or 3 with --quick).")
-def bench_cmd(json_path: Path | None, quick: bool, loop_seconds: float | None) -> None:
+def bench_cmd(json_path: Path | None, quick: bool, only: str | None, loop_seconds: float | None) -> None:
     """Measure this machine against the speed goals and print a table.
 
     Controller step (each controller), estimator update (and ahrs's, if installed), the
@@ -518,12 +594,20 @@ def bench_cmd(json_path: Path | None, quick: bool, loop_seconds: float | None) -
     \b
       sitl-ctl bench --quick
       sitl-ctl bench --json bench.json
+      sitl-ctl bench --only tick,replay_sitl,startup
     """
     from sitl_ctl.outpaths import Report, check_file, jsonable
 
     check_file(json_path, "--json")
+    sections = None
+    if only is not None:
+        sections = tuple(x.strip() for x in only.split(",") if x.strip())
+        unknown = sorted(set(sections) - set(SECTIONS))
+        if unknown or not sections:
+            raise click.BadParameter(f"unknown section(s) {', '.join(unknown) or '(none given)'}; "
+                                     f"choose from {', '.join(SECTIONS)}", param_hint="--only")
     out = Report(json_path)
     out.echo("sitl-ctl bench" + (" --quick" if quick else "") + ": measuring (the machine should be otherwise idle) ...")
-    result = run_bench(quick=quick, loop_seconds=loop_seconds, echo=out.echo)
+    result = run_bench(quick=quick, loop_seconds=loop_seconds, echo=out.echo, only=sections)
     out.echo(format_table(result))
     out.write_json(json.dumps(jsonable(result), indent=2))

@@ -47,3 +47,21 @@ def test_missing_pieces_are_reported_not_raised():
     assert all(g["met"] is None for g in r["goals"].values())
     text = format_table(r)
     assert "not available" in text and "not measured" in text
+
+
+@pytest.mark.slow
+def test_only_runs_the_sections_asked_for(tmp_path):
+    out = tmp_path / "bench.json"
+    r = CliRunner().invoke(main, ["bench", "--only", "replay_sitl", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    data = json.loads(out.read_text())
+    assert "replay_sitl" in data and "tick" not in data and "loop" not in data
+    rs = data["replay_sitl"]
+    assert rs["ticks"] > 6000 and rs["realtime_factor"] > 0 and data["goals"]["replay_sitl"]["value"] > 0
+    assert data["goals"]["tick"]["met"] is None  # not measured in this run
+    assert "ArduCopter SITL tlog" in r.output
+
+
+def test_only_refuses_unknown_sections_before_any_work():
+    r = CliRunner().invoke(main, ["bench", "--only", "tick,nonsense"])
+    assert r.exit_code == 2 and "nonsense" in r.output and "replay_sitl" in r.output
