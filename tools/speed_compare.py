@@ -8,9 +8,11 @@ alike), it measures in fresh subprocesses:
 
 * ``help_s``        wall time of ``sitl-ctl --help``;
 * ``replay_fly_s``  wall time of a whole ``sitl-ctl replay`` of a 2 s ``fly`` log (lockstep,
-  the embedded vehicle; flown once per tree before the rounds);
+  the embedded vehicle; flown once per tree before the rounds), and its CPU time (a second
+  run), which a loaded machine disturbs less;
 * ``replay_sitl``   ``replay_file`` of tests/data/arducopter_sitl_flight.tlog with 100 Hz ticks
-  (``--ticks rate``): wall time and times real time, the process warmed by a first replay;
+  (``--ticks rate``): wall and CPU time and times real time, the process warmed by a first
+  replay;
 * ``tick_us``       ``sitl_ctl.bench.bench_tick``: one whole tick bytes -> bytes (median).
 
 and prints the median of each over the rounds. Bytecode is cached under a private
@@ -34,11 +36,11 @@ from sitl_ctl.bench import bench_tick
 from sitl_ctl.replay.engine import replay_file
 log = sys.argv[1]
 replay_file(log, ticks="rate", rate_hz=100.0)  # warm: the compiled kernels loaded once
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 res = replay_file(log, ticks="rate", rate_hz=100.0)
-wall = time.perf_counter() - t0
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 tick = bench_tick(2000)
-print(json.dumps({"replay_sitl_wall_s": wall, "replay_sitl_rt": res["log_duration_s"] / wall,
+print(json.dumps({"replay_sitl_wall_s": wall, "replay_sitl_cpu_s": cpu, "replay_sitl_rt": res["log_duration_s"] / wall,
                   "replay_sitl_ticks": res["ticks"], "tick_us": tick["median_us"],
                   "tick_parts_us": tick["parts_median_us"]}))
 '''
@@ -58,6 +60,14 @@ def _timed(cmd, env, cwd) -> float:
     if r.returncode != 0:
         raise RuntimeError(f"{' '.join(map(str, cmd))}: rc {r.returncode}: {r.stderr[-2000:]}")
     return time.perf_counter() - t0
+
+
+def _cpu(cmd, env, cwd) -> float:
+    """CPU seconds (user + system) of a child process: less at the mercy of the load than wall time."""
+    before = os.times()
+    subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, check=True)
+    after = os.times()
+    return (after.children_user - before.children_user) + (after.children_system - before.children_system)
 
 
 def main() -> None:
@@ -82,7 +92,8 @@ def main() -> None:
         for tree in trees:
             env = envs[tree]
             r = {"help_s": _timed([py, "-m", "sitl_ctl.cli", "--help"], env, work),
-                 "replay_fly_s": _timed([py, "-m", "sitl_ctl.cli", "replay", str(fly_logs[tree])], env, work)}
+                 "replay_fly_s": _timed([py, "-m", "sitl_ctl.cli", "replay", str(fly_logs[tree])], env, work),
+                 "replay_fly_cpu_s": _cpu([py, "-m", "sitl_ctl.cli", "replay", str(fly_logs[tree])], env, work)}
             out = subprocess.run([py, "-c", _INNER, str(sitl_log)], env=env, cwd=work, capture_output=True,
                                  text=True, check=True).stdout
             r.update(json.loads(out.strip().splitlines()[-1]))
@@ -97,11 +108,13 @@ def main() -> None:
         parts = {k: statistics.median(r["tick_parts_us"][k] for r in rows[tree]) for k in rows[tree][0]["tick_parts_us"]}
         summary[str(tree)] = {**med, "tick_parts_us": parts}
         print(f"  {tree}:")
-        print(f"    sitl-ctl --help {med['help_s']:.3f} s; replay of a 2 s fly log {med['replay_fly_s']:.3f} s")
+        print(f"    sitl-ctl --help {med['help_s']:.3f} s; replay of a 2 s fly log {med['replay_fly_s']:.3f} s "
+              f"({med['replay_fly_cpu_s']:.3f} s of CPU)")
         print(f"    whole tick bytes->bytes {med['tick_us']:.1f} us (parse / on_message / tick / pack: "
               + " / ".join(f"{v:.1f}" for v in parts.values()) + " us)")
         print(f"    replay of the ArduCopter SITL tlog at 100 Hz ticks: {med['replay_sitl_wall_s']:.3f} s, "
-              f"{med['replay_sitl_rt']:.0f}x real time ({med['replay_sitl_ticks']:.0f} ticks)")
+              f"{med['replay_sitl_rt']:.0f}x real time ({med['replay_sitl_ticks']:.0f} ticks; "
+              f"{med['replay_sitl_cpu_s']:.3f} s of CPU)")
     if a.json:
         a.json.write_text(json.dumps(summary, indent=2))
 
