@@ -33,3 +33,18 @@ def fly_sampled(vehicle, ctl, ref_traj, seconds, rate_hz=100.0, x0=None, thrust_
         if stop_on_divergence and (not np.all(np.isfinite(plant.x)) or errs[-1] > 20):
             break
     return np.array(errs), np.array(tilts), outs, plant
+
+
+def replay_events(pipeline, events):
+    """Run recorded events through a pipeline: ("rx", t, msg) feeds it, ("tick", t, _) ticks
+    it; the messages each tick produced, in order (the replay engine's recorded mode,
+    written out plainly for a test to check the engine's rule against)."""
+    produced = []
+    for kind, t, msg in events:
+        if kind == "rx":
+            pipeline.on_message(t, msg)
+        elif kind == "tick":
+            produced.extend(pipeline.tick(t).messages)
+        else:
+            raise ValueError(f"unknown event kind {kind!r}")
+    return produced

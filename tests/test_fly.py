@@ -19,7 +19,8 @@ import pytest
 from click.testing import CliRunner
 
 from sitl_ctl import runlog
-from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, is_command, replay_events
+from helpers import replay_events
+from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, is_command
 from sitl_ctl.runtime.session import Session, SessionOptions
 
 pytestmark = pytest.mark.integration

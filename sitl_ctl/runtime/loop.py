@@ -42,7 +42,8 @@ its tick time -- nothing else. Concretely (see ``sitl_ctl.runtime.pipeline.Pipel
    is the engage (the reference is anchored there), so a replay needs no other marker.
 The pipeline configuration (controller, gains, output, rate, time base, the vehicle's
 parameters read at preflight) is written beside the tlog (``session.json``) and into the
-controller log's meta; ``Pipeline.from_config`` rebuilds it and ``replay_events`` reruns it.
+controller log's meta; ``Pipeline.from_config`` rebuilds it and ``sitl_ctl.replay.engine``
+reruns it.
 Tested byte for byte on a lockstep flight (tests/test_fly.py) and, by the replay's own
 tests, on wall-clock flights.
 """

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Iterable, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -44,7 +44,7 @@ from sitl_ctl.control.altitude import AltitudeMode
 from sitl_ctl.runtime.outputs import AnglesSettings, MotorsSettings, OutputMode, RatesSettings
 
 __all__ = ["PipelineConfig", "Pipeline", "TickError", "AutopilotEstimator", "AnchoredReference", "CONSUMED_TYPES",
-           "decode_message", "is_command", "replay_events"]
+           "decode_message", "is_command"]
 
 
 class TickError(RuntimeError):
@@ -609,24 +609,6 @@ class Pipeline:
         row.update(out_mod.command_fields(cmd))
         row.update(extra)
         return row
-
-
-def replay_events(pipeline: Pipeline, events: Iterable[tuple[str, float, Any]]) -> list:
-    """Run recorded events through a pipeline: ("rx", t, msg) feeds it, ("tick", t, _) ticks it.
-
-    Returns the messages each tick produced, in order -- equal to the recorded commands when
-    the events come from a ``sitl-ctl fly`` tlog (rx = incoming messages, tick = each
-    outgoing message for which ``is_command`` holds, t = its tlog stamp).
-    """
-    produced = []
-    for kind, t, msg in events:
-        if kind == "rx":
-            pipeline.on_message(t, msg)
-        elif kind == "tick":
-            produced.extend(pipeline.tick(t).messages)
-        else:
-            raise ValueError(f"unknown event kind {kind!r}")
-    return produced
 
 
 def _all_finite(*arrays) -> bool:
