@@ -77,11 +77,16 @@ class VehicleParams:
         return replace(self, inertia_kg_m2=tuple(float(v) for v in inertia_kg_m2))
 
 
+PACKAGED_VEHICLES = ("qav250", "arducopter-sitl-x")  # sitl_ctl/data/<name>.toml
+
+
 def load_vehicle(source: str | Path | None = None) -> VehicleParams:
-    """The packaged QAV250 (``None`` or ``"qav250"``), or a TOML file of VehicleParams keys."""
-    if source is None or source == "qav250":
-        return from_mapping(VehicleParams, read_packaged_toml("qav250.toml"), "qav250.toml")
+    """A packaged vehicle by name (``None`` = ``"qav250"``, the thesis's; ``"arducopter-sitl-x"``,
+    ArduPilot's SITL quad X), or a TOML file of VehicleParams keys."""
+    if source is None or str(source) in PACKAGED_VEHICLES:
+        name = "qav250" if source is None else str(source)
+        return from_mapping(VehicleParams, read_packaged_toml(f"{name}.toml"), f"{name}.toml")
     path = Path(source)
     if not path.exists():
-        raise ParamError(f"{source}: no such vehicle file (or use 'qav250')")
+        raise ParamError(f"{source}: no such vehicle file (or one of {', '.join(PACKAGED_VEHICLES)})")
     return from_mapping(VehicleParams, read_toml(path), str(path))

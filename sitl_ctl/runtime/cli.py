@@ -91,7 +91,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
             sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
             props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, overwrite=False, realtime=False,
-            trajectory_kw=None, pilot_sticks=None, altitude=None, takeoff_m=None, land=False) -> dict:
+            trajectory_kw=None, pilot_sticks=None, altitude=None, takeoff_m=None, land=False, vehicle=None) -> dict:
     """Run one session and return the JSON summary (the ``fly`` command's engine)."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
     from sitl_ctl.runtime.session import Session, SessionOptions
@@ -122,7 +122,8 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
     cfg = PipelineConfig(output=output, controller=controller, gains=gains, trajectory=trajectory,
                          trajectory_kw=dict(trajectory_kw or {}), rate_hz=rate_hz,
                          time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run,
-                         altitude=altitude, sensor_timing="as-stamped" if connect is None else "auto")
+                         altitude=altitude, sensor_timing="as-stamped" if connect is None else "auto",
+                         vehicle=vehicle)
     from sitl_ctl.runtime.session import claim_log_dir
 
     log_dir = claim_log_dir(Path(log_dir) if log_dir else _default_log_dir(), overwrite)
@@ -143,15 +144,15 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
                           OutputMode.MOTORS: "STABILIZE"}[mode]
             embedded = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", lockstep=lockstep, rate_hz=rate_hz,
                                                      start_mode=start_mode, seed=vehicle_seed,
-                                                     pilot_sticks=pilot_sticks)).start(notice=notice)
+                                                     pilot_sticks=pilot_sticks, vehicle_file=vehicle)).start(notice=notice)
             connect = embedded.url
             engage_now = True if engage_now is None else engage_now
             set_mode = True if set_mode is None else set_mode
         opts = SessionOptions(url=connect, pipeline=cfg, duration_s=duration_s, log_dir=log_dir, sysid=sysid,
                               engage_now=bool(engage_now), engage_channel=engage_channel, stale_s=stale_s,
                               max_error_m=max_error_m, set_mode=bool(set_mode), props_off_confirmed=props_off,
-                              status=status, notice=notice, realtime=realtime, overwrite=overwrite, motors_handover=(mode is OutputMode.MOTORS and embedded is not None),
-                              takeoff_m=takeoff_m, land=land)
+                              status=status, notice=notice, realtime=realtime, overwrite=overwrite,
+                              motors_handover=mode is OutputMode.MOTORS, takeoff_m=takeoff_m, land=land)
         if mode is OutputMode.RATES and embedded is not None:
             _set_guid_options(connect)
         result = asyncio.run(Session(opts).run())
@@ -226,11 +227,14 @@ def _set_guid_options(url: str) -> None:
                    "angles: waits in GUIDED until the throttle is centred (ALT_HOLD holds there).")
 @click.option("--land", is_flag=True,
               help="At the end (whatever ends the session, after the release): LAND and wait for the disarm.")
+@click.option("--vehicle", default=None, metavar="NAME|TOML",
+              help="The vehicle model the controller and the motors mixer use: qav250 (the thesis's, default), "
+                   "arducopter-sitl-x (ArduPilot's SITL --model x), or a VehicleParams TOML file.")
 @click.option("--i-confirm-props-off", "props_off", is_flag=True,
               help="Required for --output motors against anything but the embedded vehicle.")
 def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s,
         log_dir, overwrite, json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m,
-        estimator, set_mode, realtime, takeoff_m, land, props_off):
+        estimator, set_mode, realtime, takeoff_m, land, vehicle, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
     position from where the vehicle is at engage; the pilot keeps the throttle.
 
@@ -280,7 +284,7 @@ def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_
                     stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
                     set_mode=set_mode, status=_status_sink, notice=_notice_sink, realtime=realtime,
                     trajectory_kw=trajectory_kw, pilot_sticks=pilot_sticks, overwrite=overwrite, altitude=altitude,
-                    takeoff_m=takeoff_m, land=land)
+                    takeoff_m=takeoff_m, land=land, vehicle=vehicle)
     except (ValueError, OSError) as exc:
         raise BadInput(str(exc)) from None
     if sys.stderr.isatty():

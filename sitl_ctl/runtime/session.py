@@ -515,12 +515,16 @@ class Session:
                     if v is not None:
                         params[f"SERVO{i}_FUNCTION"] = v
                 if self.opts.motors_handover:
-                    # Outputs 1..4 follow RC 9..12 from engage to release (set then, restored after).
-                    self._servo_restore = {f"SERVO{i}_FUNCTION": params.get(f"SERVO{i}_FUNCTION") for i in range(1, 5)}
-                    if any(v is None for v in self._servo_restore.values()):
-                        raise PreflightError("motors handover: could not read SERVO1..4_FUNCTION")
-                    for i in range(1, 5):
-                        params[f"SERVO{i}_FUNCTION"] = 58.0 + i  # RCIN9..12
+                    # Outputs 1..4 follow RC 9..12 from engage to release (link/ardupilot_motors.py)
+                    from sitl_ctl.link.ardupilot_motors import HandoverError, handover_plan
+
+                    try:
+                        self._servo_restore = handover_plan(params)
+                    except HandoverError as exc:
+                        raise PreflightError(str(exc)) from None
+                    if self._servo_restore:
+                        for i in range(1, 5):
+                            params[f"SERVO{i}_FUNCTION"] = 58.0 + i  # RCIN9..12
             sysid = await pc.read_first_async(("MAV_GCS_SYSID", "SYSID_MYGCS"), 0.5, 2)
             if sysid is None:
                 raise PreflightError("could not read MAV_GCS_SYSID / SYSID_MYGCS: cannot tell whether the vehicle "
@@ -623,6 +627,7 @@ class Session:
     _gps_fix: int | None = None
     _override_watch = None  # runtime.failsafe.ForeignOverrideWatch while we override RC (angles)
     _servo_restore: dict | None = None
+    _servo_taken = False  # motors: SERVO1..4_FUNCTION switched to RC passthrough, not yet restored
     _rc = True
     _pilot = "RC_CHANNELS"  # the message with the pilot's sticks (PX4: MANUAL_CONTROL)
     _offboard = None  # PX4: the OFFBOARD handover (sitl_ctl.link.px4)
@@ -697,22 +702,6 @@ class Session:
         self.signals += 1
         self.stop(reason, detail)
 
-    async def _set_params(self, values: dict) -> None:
-        """PARAM_SET each and wait for the echo, without blocking the loop."""
-        from sitl_ctl.link.connection import mavlink
-
-        tsys, tcomp = self.link.target_system, self.link.target_component or 1
-        for name, value in values.items():
-            for _ in range(3):
-                self._send(mavlink.MAVLink_param_set_message(tsys, tcomp, name.encode(), float(value),
-                                                             mavlink.MAV_PARAM_TYPE_INT16))
-                m = await self.link.wait_for_async(
-                    lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name
-                    and abs(m.param_value - float(value)) < 0.5, 0.5)
-                if m is not None:
-                    break
-            else:
-                raise PreflightError(f"vehicle did not accept {name} = {value:g}")
     _stream_times: dict | None = None
     _streams_requested = False
 
@@ -774,7 +763,7 @@ class Session:
                 if self.link.vehicle.is_px4 and not self.cfg.dry_run:
                     await self._enter_offboard()
                 if self._servo_restore:
-                    await self._set_params({k: 58.0 + int(k[5]) for k in self._servo_restore})
+                    await self._take_motors()
                 with realtime_priority(self.opts.realtime) as rt:
                     self.preflight["realtime"] = rt.active if not rt.error else rt.error
                     await self._control()
@@ -959,6 +948,8 @@ class Session:
             self.preflight["released_to"] = self._offboard.released_to
             self.preflight["offboard_seen_after_s"] = self._offboard.switch_s
             return
+        if self._servo_taken:  # motors: the mixer's outputs back first, then our override released
+            await self._give_motors_back()
         if self.cfg.dry_run or self.pipeline is None or self.ticks == 0:
             return  # nothing was overridden
         chans = self.pipeline.driven_channels
@@ -996,10 +987,31 @@ class Session:
                 if self.cfg.output == OutputMode.RATES.value and self.link.vehicle is not None \
                         and self.link.vehicle.is_ardupilot:
                     await self._hand_rates_back()
-            if self._servo_restore:  # hand the motors back to the autopilot's mixer
-                await self._set_params(self._servo_restore)
         except Exception as exc:  # a dead link: nothing more can be sent
             self.detail += f" (release interrupted: {type(exc).__name__}: {exc})"
+
+    async def _take_motors(self) -> None:
+        """motors: outputs 1..4 onto RC 9..12, held at the model's hover PWM until the first tick."""
+        from sitl_ctl.link.ardupilot_motors import take_motors
+
+        v = self.pipeline.vehicle
+        hold, _ = self.pipeline.mixer.pwm_from_wrench(v.hover_pwm_set_us, np.zeros(3))
+        self._servo_taken = True  # whatever switched must be switched back
+        failed = await take_motors(self.link, self._send, [float(x) for x in hold])
+        if failed:
+            self.stop(EndReason.PREFLIGHT_FAILED, f"motors handover: the vehicle did not confirm {', '.join(failed)}")
+
+    async def _give_motors_back(self) -> None:
+        from sitl_ctl.link.ardupilot_motors import give_motors_back
+
+        try:
+            failed = await give_motors_back(self.link, self._send, self._servo_restore)
+        except Exception as exc:  # a dead link
+            failed = [f"{type(exc).__name__}: {exc}"]
+        self._servo_taken = bool(failed)
+        self.preflight["servo_restored"] = not failed
+        self.detail += ("; motors back on the autopilot's mixer (SERVO1..4_FUNCTION restored)" if not failed
+                        else f"; SERVO1..4_FUNCTION NOT restored ({', '.join(failed)}): the motors follow RC 9..12")
 
     async def _hand_rates_back(self) -> None:
         """ArduCopter ``rates``: out of GUIDED_NOGPS into ALT_HOLD, seen on the heartbeat. With
