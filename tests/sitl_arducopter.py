@@ -159,7 +159,8 @@ def start_arducopter(root: Path, workdir: Path, speedup: float = BOOT_SPEEDUP) -
 
 @dataclass
 class Seen:
-    rc: list = field(default_factory=list)  # (t_monotonic, chan1..8 raw)
+    rc: list = field(default_factory=list)  # (t_monotonic, chan1..16 raw)
+    servo: list = field(default_factory=list)  # (t_monotonic, SERVO_OUTPUT_RAW servo1..4 raw)
     hb: list = field(default_factory=list)  # (t_monotonic, custom_mode, armed)
     alt: list = field(default_factory=list)  # (t_monotonic, GLOBAL_POSITION_INT.relative_alt m)
     texts: list = field(default_factory=list)  # (t_monotonic, STATUSTEXT)
@@ -198,6 +199,12 @@ class Pilot:
         if got is None or abs(got - value) > 1e-3 * max(1.0, abs(value)):
             raise RuntimeError(f"SITL did not take {name} = {value} (echo {got})")
 
+    def read_param(self, name: str) -> float | None:
+        from sitl_ctl.link.params import ParamClient
+
+        with self._lock:
+            return ParamClient(self.link).read(name)
+
     def set_mode(self, mode: str) -> None:
         from sitl_ctl.link.ardupilot_flight import set_mode
 
@@ -208,7 +215,8 @@ class Pilot:
     def start(self) -> "Pilot":
         m = self.mavlink
         with self._lock:
-            for mid, hz in ((m.MAVLINK_MSG_ID_RC_CHANNELS, 10.0), (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0)):
+            for mid, hz in ((m.MAVLINK_MSG_ID_RC_CHANNELS, 10.0), (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0),
+                            (m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 10.0)):
                 self.link.set_message_interval(mid, hz)
         self._thread = threading.Thread(target=self._loop, name="sitl-pilot", daemon=True)
         self._thread.start()
@@ -246,7 +254,9 @@ class Pilot:
                 continue
             mtype = m.get_type()
             if mtype == "RC_CHANNELS":
-                self.seen.rc.append((t, tuple(getattr(m, f"chan{i}_raw") for i in range(1, 9))))
+                self.seen.rc.append((t, tuple(getattr(m, f"chan{i}_raw") for i in range(1, 17))))
+            elif mtype == "SERVO_OUTPUT_RAW" and m.port == 0:
+                self.seen.servo.append((t, tuple(getattr(m, f"servo{i}_raw") for i in range(1, 5))))
             elif mtype == "HEARTBEAT" and m.get_srcComponent() == self.link.target_component:
                 armed = bool(m.base_mode & self.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.seen.hb.append((t, int(m.custom_mode), armed))
@@ -264,7 +274,8 @@ class Pilot:
             v = self.link.vehicle
             return {"mode": v.custom_mode, "mode_name": v.mode_name, "armed": v.armed,
                     "alt_m": self.seen.alt[-1][1] if self.seen.alt else float("nan"),
-                    "rc": self.seen.rc[-1][1] if self.seen.rc else None}
+                    "rc": self.seen.rc[-1][1] if self.seen.rc else None,
+                    "servo": self.seen.servo[-1][1] if self.seen.servo else None}
 
     def wait(self, cond, timeout_s: float, what: str) -> dict:
         t_end = time.monotonic() + timeout_s
