@@ -171,6 +171,31 @@ def test_async_helpers_against_the_embedded_vehicle():
     assert info.is_ardupilot and ack.accepted and value == 3000.0 and missing is None and att is not None
 
 
+def test_read_many_pipelined_equals_one_by_one():
+    """More names than the window, one the vehicle lacks: the same values as reading them one
+    by one, the missing one None."""
+    from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
+
+    names = ["ANGLE_MAX", "RC_OVERRIDE_TIME", "GUID_OPTIONS", "SCHED_LOOP_RATE", "NOPE", "RCMAP_ROLL",
+             "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW", "RC1_MIN", "RC1_MAX", "RC1_TRIM", "RC3_MIN", "RC3_MAX"]
+
+    async def session(url):
+        link = open_link(url, connect_timeout_s=5.0)
+        try:
+            await link.wait_heartbeat_async(5.0)
+            many = await ParamClient(link).read_many_async(names, timeout_s=0.1, retries=2, window=4)
+            one = {n: await ParamClient(link).read_async(n, timeout_s=0.1, retries=2) for n in names}
+            return many, one
+        finally:
+            link.close()
+
+    with EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0"), mode="thread") as ev:
+        many, one = asyncio.run(session(ev.url))
+    assert list(many) == names and many == one
+    assert many["NOPE"] is None and many["ANGLE_MAX"] == 3000.0
+    assert sum(v is not None for v in many.values()) == len(names) - 1
+
+
 def test_px4_params_are_bytewise():
     as_float = struct.unpack("<f", struct.pack("<i", 123456))[0]
     assert decode_param_value(as_float, M.MAV_PARAM_TYPE_INT32, bytewise=True) == 123456

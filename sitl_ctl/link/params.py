@@ -115,6 +115,48 @@ class ParamClient:
                 return self._accept(name, m)
         return None
 
+    async def read_many_async(self, names, timeout_s: float = 0.5, retries: int = 3,
+                              window: int = 8) -> dict[str, float | None]:
+        """Several parameters at once: up to ``window`` requests in flight, each answer
+        freeing a slot for the next; when nothing answers for ``timeout_s`` the requests in
+        flight count as unanswered this round, and what is missing after a round is asked
+        again, ``retries`` rounds in all (a name the vehicle lacks reads None). Same
+        answers as ``read_async`` one by one, without a round trip per name. ArduPilot
+        queues the requests it has not served (20 of them, GCS_Param.cpp param_requests) and
+        drops what does not fit, so the window stays below that."""
+        wanted = list(dict.fromkeys(names))
+        for n in wanted:
+            self._request(n)  # the name check, before anything is sent
+        out: dict[str, float | None] = {n: None for n in wanted}
+        tsys = self.link.target_system
+        for _ in range(max(1, retries)):
+            todo = [n for n in wanted if out[n] is None]
+            if not todo:
+                break
+            inflight: set[str] = set()
+            got: list[str] = []  # answered since the last look (the watch sees every message)
+
+            def collect(m) -> bool:
+                if m.get_type() == "PARAM_VALUE" and (tsys == 0 or m.get_srcSystem() == tsys):
+                    name = _name(m)
+                    if name in out and out[name] is None:  # in flight, or late from a round before
+                        inflight.discard(name)
+                        out[name] = self._accept(name, m)
+                        got.append(name)
+                return False  # keep watching
+
+            with self.link.watch(collect):
+                while todo or inflight:
+                    while todo and len(inflight) < max(1, window):
+                        n = todo.pop(0)
+                        inflight.add(n)
+                        self.link.send(self._request(n))
+                    if not got and await self.link.wait_for_async(lambda m: bool(got), timeout_s) is None \
+                            and not got:
+                        inflight.clear()  # nothing answered for timeout_s: these are asked again next round
+                    got.clear()
+        return out
+
     def read_first(self, names, timeout_s: float = 0.5, retries: int = 2) -> tuple[str, float] | None:
         """The first of ``names`` the vehicle has (for renamed parameters)."""
         for n in names:

@@ -499,21 +499,13 @@ class Session:
                      "PILOT_Y_EXPO", "RCMAP_ROLL", "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW",
                      "MOT_THST_HOVER",  # rates: stick -> thrust by ArduCopter's curve (outputs.py)
                      "PILOT_SPEED_UP", "PILOT_SPEED_DN", "THR_DZ"]  # --altitude hold (control/altitude.py)
-            for n in names:
-                v = await pc.read_async(n, 0.3, 2)
-                if v is not None:
-                    params[n] = v
+            params.update({k: v for k, v in (await pc.read_many_async(names, 0.3, 2)).items() if v is not None})
             rmap = [int(params.get(f"RCMAP_{a}", d)) for a, d in (("ROLL", 1), ("PITCH", 2), ("THROTTLE", 3), ("YAW", 4))]
-            for ch in sorted(set(rmap)):
-                for s in ("MIN", "TRIM", "MAX", "DZ", "REVERSED"):
-                    v = await pc.read_async(f"RC{ch}_{s}", 0.3, 2)
-                    if v is not None:
-                        params[f"RC{ch}_{s}"] = v
+            more = [f"RC{ch}_{s}" for ch in sorted(set(rmap)) for s in ("MIN", "TRIM", "MAX", "DZ", "REVERSED")]
             if self.mode is OutputMode.MOTORS:
-                for i in range(1, 5):
-                    v = await pc.read_async(f"SERVO{i}_FUNCTION", 0.5, 2)
-                    if v is not None:
-                        params[f"SERVO{i}_FUNCTION"] = v
+                more += [f"SERVO{i}_FUNCTION" for i in range(1, 5)]
+            params.update({k: v for k, v in (await pc.read_many_async(more, 0.3, 2)).items() if v is not None})
+            if self.mode is OutputMode.MOTORS:
                 if self.opts.motors_handover:
                     # Outputs 1..4 follow RC 9..12 from engage to release (link/ardupilot_motors.py)
                     from sitl_ctl.link.ardupilot_motors import HandoverError, handover_plan
@@ -549,10 +541,8 @@ class Session:
             from sitl_ctl.link.px4 import OFFBOARD_PARAMS, offboard_report
 
             pc = ParamClient(link)
-            for n in OFFBOARD_PARAMS:
-                v = await pc.read_async(n, 0.5, 2)
-                if v is not None:
-                    params[n] = v
+            params.update({k: v for k, v in (await pc.read_many_async(OFFBOARD_PARAMS, 0.5, 2)).items()
+                           if v is not None})
             self.preflight["px4_offboard"] = offboard_report(params).text
             loss_s = max(float(params.get("COM_OF_LOSS_T", 1.0)), 1e-3)
             if self.cfg.rate_hz < max(2.0, 4.0 / loss_s):  # PX4's proof of life: > 2 Hz, and
