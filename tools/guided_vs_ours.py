@@ -58,7 +58,7 @@ def _reference(spec: str):
     return ref, float(ref.nominal_duration_s), 2.0 * math.pi / abs(float(t.kwargs["omega_rad_s"]))
 
 
-def fly_guided(url: str, spec: str, laps: float, pilot) -> dict:
+def fly_guided(url: str, spec: str, laps: float, pilot, work: Path) -> dict:
     """GUIDED along the reference; returns the tracking summary of the autopilot's estimate."""
     from sitl_ctl.link.connection import mavlink, open_link
     from sitl_ctl.runtime.outputs import yaw_of
@@ -112,6 +112,9 @@ def fly_guided(url: str, spec: str, laps: float, pilot) -> dict:
         finally:
             link.close()
     arrays = {"t_s": np.array(rows_t), "p_ned_m": np.array(rows_p), "p_d": np.array(rows_d)}
+    out = work / f"{spec.split(':')[0]}-guided"
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(out / "guided.npz", **arrays)
     return tracking_summary(arrays, horizontal_only=True, settle_s=settle_s)
 
 
@@ -128,14 +131,30 @@ def fly_ours(url: str, spec: str, laps: float, controller: str, output: str, wor
     if output == "rates":
         cmd += ["--altitude", "hold", "--set-mode"]
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=duration + 90.0)
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=duration + 300.0)
     (out / "stdout.txt").write_text(p.stdout + p.stderr)
     d = json.loads((out / "fly.json").read_text()) if (out / "fly.json").exists() else {}
     if d.get("end_reason") != "duration":
         return {"rmse_position_m": None, "max_position_error_m": None, "max_tilt_deg": None,
                 "note": f"{d.get('end_reason')}: {d.get('end_detail')}"}
     arrays, _ = load(out / "log" / "controller.npz")
-    return tracking_summary(arrays, horizontal_only=True, settle_s=settle_s)
+    r = tracking_summary(arrays, horizontal_only=True, settle_s=settle_s)
+    r["overruns"] = d.get("loop", {}).get("overruns")
+    return r
+
+
+def warm_up(controllers, outputs) -> None:
+    """Compile (or load from numba's cache) every kernel the flights will run, on the
+    embedded vehicle, so that no flight spends its first seconds compiling."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    with tempfile.TemporaryDirectory(prefix="guided-vs-ours-warm-") as tmp:
+        for c in controllers:
+            for o in outputs:
+                t0 = time.monotonic()
+                subprocess.run([sys.executable, "-m", "sitl_ctl.cli", "fly", "--controller", c, "--output", o,
+                                "--duration", "0.5", "--log-dir", str(Path(tmp) / f"{c}-{o}")],
+                               capture_output=True, text=True, env=env, timeout=900.0)
+                print(f"warm-up {c} {o}: {time.monotonic() - t0:.0f} s", flush=True)
 
 
 def _settle(pilot, alt0: float) -> None:
@@ -158,23 +177,34 @@ def main(argv=None) -> int:
     ap.add_argument("--controller", action="append", default=None, help=f"repeatable (default: {CONTROLLERS})")
     ap.add_argument("--output", action="append", default=None, choices=OUTPUTS, help="repeatable (default: both)")
     ap.add_argument("--laps", type=float, default=2.0, help="laps flown after the spin-up (>= 1.5; scored: all but the first)")
+    ap.add_argument("--guided-only", action="store_true", help="fly ArduPilot GUIDED only")
+    ap.add_argument("--no-warm-up", action="store_true", help="skip compiling the kernels first")
     ap.add_argument("--out-md", default=None)
     ap.add_argument("--out-csv", default=None)
+    ap.add_argument("--keep", default=None, metavar="DIR",
+                    help="keep every flight's logs here (GUIDED: guided.npz; ours: fly's log folder)")
     a = ap.parse_args(argv)
     if not a.sitl or not (Path(a.sitl) / "bin" / "arducopter").exists():
         ap.error("--sitl DIR (or SITL_CTL_ARDUCOPTER) must hold bin/arducopter")
     if not (math.isfinite(a.laps) and a.laps >= 1.5):
         ap.error("--laps must be >= 1.5")
+    if a.keep and Path(a.keep).exists() and any(Path(a.keep).iterdir()):
+        ap.error(f"--keep {a.keep}: not empty")
     for path in (a.out_md, a.out_csv):
         if path and not Path(path).parent.is_dir():
             ap.error(f"{path}: no such directory")
     from sitl_arducopter import _field
 
     trajs, ctls, outs = a.trajectory or TRAJECTORIES, a.controller or CONTROLLERS, a.output or OUTPUTS
+    if a.guided_only:
+        ctls = ()
+    elif not a.no_warm_up:
+        warm_up(ctls, outs)
     rows = []
     t_start = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="guided-vs-ours-") as tmp, \
             _field(Path(a.sitl), Path(tmp) / "sitl", 5.0) as f:
+        work = Path(a.keep) if a.keep else Path(tmp)
         f.pilot.set_param("GUID_OPTIONS", 8)  # rates: thrust as thrust (ALT_HOLD and GUIDED ignore it)
         alt0 = f.pilot.now()["alt_m"]
         for spec in trajs:
@@ -184,15 +214,16 @@ def main(argv=None) -> int:
                 t0 = time.monotonic()
                 try:
                     if ctl is None:
-                        r = fly_guided(f.ctl_url, spec, a.laps, f.pilot)
+                        r = fly_guided(f.ctl_url, spec, a.laps, f.pilot, work)
                         output = "GUIDED"
                     else:
-                        r = fly_ours(f.ctl_url, spec, a.laps, ctl, output, Path(tmp))
+                        r = fly_ours(f.ctl_url, spec, a.laps, ctl, output, work)
                 except Exception as exc:  # one flight failing is a row, not the end of the table
                     r = {"rmse_position_m": None, "note": f"{type(exc).__name__}: {exc}"}
                 row = {"trajectory": spec, "flown_by": label, "output": output,
                        "rmse_after_first_lap_m": r.get("rmse_position_m"), "max_m": r.get("max_position_error_m"),
-                       "max_tilt_deg": r.get("max_tilt_deg"), "note": r.get("note", ""),
+                       "max_tilt_deg": r.get("max_tilt_deg"), "overruns": r.get("overruns"),
+                       "note": r.get("note", ""),
                        "wall_s": round(time.monotonic() - t0, 1)}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
@@ -202,11 +233,12 @@ def main(argv=None) -> int:
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-    lines = ["| trajectory | flown by | output | RMSE after lap 1 (m) | max (m) | max tilt (deg) | note |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| trajectory | flown by | output | RMSE after lap 1 (m) | max (m) | max tilt (deg) | loop overruns | note |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| `{r['trajectory']}` | {r['flown_by']} | {r['output']} | {_fmt(r['rmse_after_first_lap_m'])} "
-                     f"| {_fmt(r['max_m'])} | {_fmt(r['max_tilt_deg'])} | {r['note']} |")
+                     f"| {_fmt(r['max_m'])} | {_fmt(r['max_tilt_deg'])} | "
+                     f"{'-' if r['overruns'] is None else r['overruns']} | {r['note']} |")
     table = "\n".join(lines)
     print(table)
     if a.out_md:
