@@ -101,10 +101,10 @@ def fly_guided(url: str, spec: str, laps: float, pilot, work: Path) -> dict:
                 link.send(target(t)[0])
                 next_send += 1.0 / GUIDED_HZ
             for tr, m in link.recv_nonblocking():
-                if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == link.target_system:
+                if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == link.target_system and tr >= t0:
                     rows_t.append(tr - t0)
                     rows_p.append((m.x, m.y, m.z))
-                    rows_d.append(target(max(0.0, tr - t0))[1])
+                    rows_d.append(target(tr - t0)[1])
             time.sleep(0.002)
     finally:
         try:
