@@ -217,6 +217,25 @@ def test_motors_handover_restores_servo_functions(tmp_path):
         v.stop()
 
 
+def test_motors_dry_run_leaves_the_servo_functions_alone(tmp_path):
+    """A dry run sends nothing: no handover either (the outputs would follow RC inputs that
+    carry no override)."""
+    from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
+
+    v = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", lockstep=False, rate_hz=100.0),
+                        mode="thread").start()
+    try:
+        s = _session(v, tmp_path, duration_s=0.5, motors_handover=True,
+                     cfg={"output": "motors", "dry_run": True, "time_base": "wall"})
+        res = asyncio.run(s.run())
+        assert res.end_reason == "duration", res.detail
+        assert s._servo_restore is None and not s._servo_taken and "SERVO1..4" not in res.detail
+        sim = v.server.sim
+        assert [int(sim.params[f"SERVO{i}_FUNCTION"][0]) for i in range(1, 5)] == [33, 34, 35, 36]
+    finally:
+        v.stop()
+
+
 def test_motors_refused_without_props_off_confirmation():
     r = CliRunner().invoke(__import__("sitl_ctl.cli", fromlist=["main"]).main,
                            ["fly", "--output", "motors", "--connect", "udpin:127.0.0.1:0"])

@@ -511,12 +511,14 @@ class Session:
                     from sitl_ctl.link.ardupilot_motors import HandoverError, handover_plan
 
                     try:
-                        self._servo_restore = handover_plan(params)
+                        plan = handover_plan(params)
                     except HandoverError as exc:
                         raise PreflightError(str(exc)) from None
-                    if self._servo_restore:
+                    if plan:
                         for i in range(1, 5):
-                            params[f"SERVO{i}_FUNCTION"] = 58.0 + i  # RCIN9..12
+                            params[f"SERVO{i}_FUNCTION"] = 58.0 + i  # RCIN9..12, what the pipeline drives
+                        if not self.cfg.dry_run:  # a dry run sends nothing and switches nothing
+                            self._servo_restore = plan
             sysid = await pc.read_first_async(("MAV_GCS_SYSID", "SYSID_MYGCS"), 0.5, 2)
             if sysid is None:
                 raise PreflightError("could not read MAV_GCS_SYSID / SYSID_MYGCS: cannot tell whether the vehicle "
