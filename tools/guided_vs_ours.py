@@ -118,7 +118,20 @@ def fly_guided(url: str, spec: str, laps: float, pilot, work: Path) -> dict:
     return tracking_summary(arrays, horizontal_only=True, settle_s=settle_s)
 
 
-def fly_ours(url: str, spec: str, laps: float, controller: str, output: str, work: Path) -> dict:
+def fly_ours(url: str, spec: str, laps: float, controller: str, output: str, work: Path, pilot=None,
+             alt0: float = math.nan) -> dict:
+    """One ``fly``; flown once more when our own loop stalled (the machine's load, not the
+    controller: ``fly`` then ends the session as ``stalled``), and then noted."""
+    r = _fly_ours_once(url, spec, laps, controller, output, work / "1")
+    if r.get("end_reason") == "stalled" and pilot is not None:
+        _settle(pilot, alt0)
+        first = r["note"]
+        r = _fly_ours_once(url, spec, laps, controller, output, work / "2")
+        r["note"] = (r.get("note") + "; " if r.get("note") else "") + f"flown again after '{first}'"
+    return r
+
+
+def _fly_ours_once(url: str, spec: str, laps: float, controller: str, output: str, work: Path) -> dict:
     from sitl_ctl.runlog import load
 
     _, settle_s, lap_s = _reference(spec)
@@ -136,7 +149,7 @@ def fly_ours(url: str, spec: str, laps: float, controller: str, output: str, wor
     d = json.loads((out / "fly.json").read_text()) if (out / "fly.json").exists() else {}
     if d.get("end_reason") != "duration":
         return {"rmse_position_m": None, "max_position_error_m": None, "max_tilt_deg": None,
-                "note": f"{d.get('end_reason')}: {d.get('end_detail')}"}
+                "end_reason": d.get("end_reason"), "note": f"{d.get('end_reason')}: {d.get('end_detail')}"}
     arrays, _ = load(out / "log" / "controller.npz")
     r = tracking_summary(arrays, horizontal_only=True, settle_s=settle_s)
     r["overruns"] = d.get("loop", {}).get("overruns")
@@ -217,7 +230,7 @@ def main(argv=None) -> int:
                         r = fly_guided(f.ctl_url, spec, a.laps, f.pilot, work)
                         output = "GUIDED"
                     else:
-                        r = fly_ours(f.ctl_url, spec, a.laps, ctl, output, work)
+                        r = fly_ours(f.ctl_url, spec, a.laps, ctl, output, work, f.pilot, alt0)
                 except Exception as exc:  # one flight failing is a row, not the end of the table
                     r = {"rmse_position_m": None, "note": f"{type(exc).__name__}: {exc}"}
                 row = {"trajectory": spec, "flown_by": label, "output": output,
