@@ -124,7 +124,10 @@ def fly_ours(url: str, spec: str, laps: float, controller: str, output: str, wor
     controller: ``fly`` then ends the session as ``stalled``), and then noted."""
     r = _fly_ours_once(url, spec, laps, controller, output, work / "1")
     if r.get("end_reason") == "stalled" and pilot is not None:
-        _settle(pilot, alt0)
+        after = _settle(pilot, alt0)
+        if after:
+            r["note"] += f"; {after}"
+            return r
         first = r["note"]
         r = _fly_ours_once(url, spec, laps, controller, output, work / "2")
         r["note"] = (r.get("note") + "; " if r.get("note") else "") + f"flown again after '{first}'"
@@ -170,11 +173,48 @@ def warm_up(controllers, outputs) -> None:
                 print(f"warm-up {c} {o}: {time.monotonic() - t0:.0f} s", flush=True)
 
 
-def _settle(pilot, alt0: float) -> None:
-    """Until the vehicle hovers in ALT_HOLD, armed, within 1.5 m of the start altitude (20 s)."""
+def _settle(pilot, alt0: float) -> str:
+    """Until the vehicle hovers in ALT_HOLD, armed, within 1.5 m of the start altitude (20 s).
+    If it does not (a flight brought it down), LAND, disarm, take off again as the start did,
+    and say so (the row of the flight before gets the note)."""
+    try:
+        pilot.wait(lambda s: s["mode"] == 2 and s["armed"] and abs(s["alt_m"] - alt0) < 1.5, 20.0,
+                   "hovering in ALT_HOLD")
+        time.sleep(2.0)
+        return ""
+    except AssertionError as exc:
+        what = str(exc)
+    from sitl_ctl.link.ardupilot_flight import land, takeoff
+
+    pilot.run(land, 60.0)
+    pilot.throttle_us = None  # the radio's idle: ArduCopter 4.7 arms only there
+    time.sleep(1.0)
+    pilot.run(takeoff, alt0, ready_timeout_s=20.0)
+    pilot.throttle_us = 1500
+    time.sleep(0.3)
+    pilot.set_mode("ALT_HOLD")
     pilot.wait(lambda s: s["mode"] == 2 and s["armed"] and abs(s["alt_m"] - alt0) < 1.5, 20.0,
-               "hovering in ALT_HOLD")
+               "hovering in ALT_HOLD after the new takeoff")
     time.sleep(2.0)
+    return f"afterwards {what.split('(now')[0].strip()}: landed and took off again"
+
+
+def _write(rows, md: str | None, csv_path: str | None) -> str:
+    lines = ["| trajectory | flown by | output | RMSE after lap 1 (m) | max (m) | max tilt (deg) | loop overruns | note |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| `{r['trajectory']}` | {r['flown_by']} | {r['output']} | {_fmt(r['rmse_after_first_lap_m'])} "
+                     f"| {_fmt(r['max_m'])} | {_fmt(r['max_tilt_deg'])} | "
+                     f"{'-' if r['overruns'] is None else r['overruns']} | {r['note']} |")
+    table = "\n".join(lines)
+    if md:
+        Path(md).write_text(table + "\n")
+    if csv_path and rows:
+        with open(csv_path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    return table
 
 
 def _fmt(v) -> str:
@@ -223,7 +263,10 @@ def main(argv=None) -> int:
         for spec in trajs:
             runs = [("ArduPilot GUIDED (p+v+a targets)", None, None)] + [(c, c, o) for o in outs for c in ctls]
             for label, ctl, output in runs:
-                _settle(f.pilot, alt0)
+                after = _settle(f.pilot, alt0)
+                if after and rows:
+                    rows[-1]["note"] = (rows[-1]["note"] + "; " if rows[-1]["note"] else "") + after
+                    _write(rows, a.out_md, a.out_csv)
                 t0 = time.monotonic()
                 try:
                     if ctl is None:
@@ -240,22 +283,12 @@ def main(argv=None) -> int:
                        "wall_s": round(time.monotonic() - t0, 1)}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+                _write(rows, a.out_md, a.out_csv)  # as it goes: a stopped run keeps its rows
+        after = _settle(f.pilot, alt0)
+        if after and rows:
+            rows[-1]["note"] = (rows[-1]["note"] + "; " if rows[-1]["note"] else "") + after
     print(f"total {time.monotonic() - t_start:.0f} s", flush=True)
-    if a.out_csv:
-        with open(a.out_csv, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-    lines = ["| trajectory | flown by | output | RMSE after lap 1 (m) | max (m) | max tilt (deg) | loop overruns | note |",
-             "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| `{r['trajectory']}` | {r['flown_by']} | {r['output']} | {_fmt(r['rmse_after_first_lap_m'])} "
-                     f"| {_fmt(r['max_m'])} | {_fmt(r['max_tilt_deg'])} | "
-                     f"{'-' if r['overruns'] is None else r['overruns']} | {r['note']} |")
-    table = "\n".join(lines)
-    print(table)
-    if a.out_md:
-        Path(a.out_md).write_text(table + "\n")
+    print(_write(rows, a.out_md, a.out_csv))
     return 0
 
 
