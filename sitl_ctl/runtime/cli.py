@@ -139,6 +139,9 @@ def print_summary(d: dict, err: bool = False) -> None:
                    "angles: waits in GUIDED until the throttle is centred (ALT_HOLD holds there).")
 @click.option("--land", is_flag=True,
               help="At the end (whatever ends the session, after the release): LAND and wait for the disarm.")
+@click.option("--vehicle", default=None, metavar="NAME|TOML",
+              help="The vehicle model the controller and the motors mixer use: qav250 (the thesis's, default), "
+                   "arducopter-sitl-x (ArduPilot's SITL --model x), or a VehicleParams TOML file.")
 @click.option("--signing-key", default=None, metavar="FILE|HEX",
               help="MAVLink 2 signing: a 32-byte key (a file of 32 raw bytes or 64 hex digits, or the hex). Every "
                    "frame we send is signed; vehicle frames unsigned or wrongly signed are dropped and counted.")
@@ -151,7 +154,7 @@ def print_summary(d: dict, err: bool = False) -> None:
               help="Required for --output motors against anything but the embedded vehicle.")
 def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s,
         log_dir, overwrite, json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m,
-        estimator, set_mode, realtime, takeoff_m, land, signing_key, signing_passphrase, signing_setup, props_off):
+        estimator, set_mode, realtime, takeoff_m, land, vehicle, signing_key, signing_passphrase, signing_setup, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
     position from where the vehicle is at engage; the pilot keeps the throttle.
 
@@ -207,7 +210,7 @@ def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_
                     stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
                     set_mode=set_mode, status=_status_sink, notice=_notice_sink, realtime=realtime,
                     trajectory_kw=trajectory_kw, pilot_sticks=pilot_sticks, overwrite=overwrite, altitude=altitude,
-                    takeoff_m=takeoff_m, land=land, signing_key=key, signing_setup=signing_setup)
+                    takeoff_m=takeoff_m, land=land, vehicle=vehicle, signing_key=key, signing_setup=signing_setup)
     except NotStarted as exc:
         raise _NotStartedExit(str(exc)) from None
     except (ValueError, OSError) as exc:

@@ -42,7 +42,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
             sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
             props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, overwrite=False, realtime=False,
-            trajectory_kw=None, pilot_sticks=None, altitude=None, takeoff_m=None, land=False,
+            trajectory_kw=None, pilot_sticks=None, altitude=None, takeoff_m=None, land=False, vehicle=None,
             signing_key=None, signing_setup=False) -> dict:
     """Run one session and return its JSON summary; option combinations that cannot fly
     raise ``BadInput`` before anything starts, a vehicle that cannot be prepared
@@ -83,7 +83,8 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
     cfg = PipelineConfig(output=output, controller=controller, gains=gains, trajectory=trajectory,
                          trajectory_kw=dict(trajectory_kw or {}), rate_hz=rate_hz,
                          time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run,
-                         altitude=altitude, sensor_timing="as-stamped" if connect is None else "auto")
+                         altitude=altitude, sensor_timing="as-stamped" if connect is None else "auto",
+                         vehicle=vehicle)
     from sitl_ctl.runtime.session import claim_log_dir
 
     log_dir = claim_log_dir(Path(log_dir) if log_dir else default_log_dir(), overwrite)
@@ -104,7 +105,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
                           OutputMode.MOTORS: "STABILIZE"}[mode]
             embedded = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", lockstep=lockstep, rate_hz=rate_hz,
                                                      start_mode=start_mode, seed=vehicle_seed,
-                                                     pilot_sticks=pilot_sticks,
+                                                     pilot_sticks=pilot_sticks, vehicle_file=vehicle,
                                                      signing_key=signing_key)).start(notice=notice)
             connect = embedded.url
             engage_now = True if engage_now is None else engage_now
@@ -123,8 +124,9 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
         opts = SessionOptions(url=connect, pipeline=cfg, duration_s=duration_s, log_dir=log_dir, sysid=sysid,
                               engage_now=bool(engage_now), engage_channel=engage_channel, stale_s=stale_s,
                               max_error_m=max_error_m, set_mode=bool(set_mode), props_off_confirmed=props_off,
-                              status=status, notice=notice, realtime=realtime, overwrite=overwrite, motors_handover=(mode is OutputMode.MOTORS and embedded is not None),
-                              takeoff_m=takeoff_m, land=land, signing=signing)
+                              status=status, notice=notice, realtime=realtime, overwrite=overwrite,
+                              motors_handover=mode is OutputMode.MOTORS, takeoff_m=takeoff_m, land=land,
+                              signing=signing)
         if mode is OutputMode.RATES and embedded is not None:
             _set_guid_options(connect, signing)
         result = asyncio.run(Session(opts).run())
