@@ -265,12 +265,20 @@ def test_override_times_out_per_channel_after_rc_override_time():
 # --- flight modes ---------------------------------------------------------------------------
 
 
+def stick_map(sim: VehicleSim) -> encode.StickMap:
+    """The angles output's stick map from the vehicle's own parameters, as a session reads
+    them (SITL's RC1..8 are calibrated 1000..2000, not RC_Channel's 1100..1900 defaults)."""
+    from sitl_ctl.runtime.outputs import AnglesSettings
+
+    return AnglesSettings.from_params({k: v[0] for k, v in sim.params.items()}).stick_map
+
+
 def test_stabilize_follows_angle_sticks_from_our_encoder():
     sim = quiet_sim()
     q_d = euler_to_q(10 * DEG, -5 * DEG, 0.0)
 
     def tick(s):
-        s.handle(from_sys(encode.angles_override(1, 1, q_d, yaw_of(s), 0.0)))
+        s.handle(from_sys(encode.angles_override(1, 1, q_d, yaw_of(s), 0.0, stick_map(s))))
 
     run(sim, 2.0, tick)
     roll, pitch, _ = q_to_euler(sim.plant.x[6:10])
@@ -283,7 +291,7 @@ def test_yaw_stick_is_a_rate():
     sim = quiet_sim()
 
     def tick(s):
-        s.handle(from_sys(encode.angles_override(1, 1, np.array([1.0, 0, 0, 0]), yaw_of(s), 0.5)))
+        s.handle(from_sys(encode.angles_override(1, 1, np.array([1.0, 0, 0, 0]), yaw_of(s), 0.5, stick_map(s))))
 
     run(sim, 1.0, tick)
     assert sim.plant.x[12] == pytest.approx(0.5, abs=0.03)
@@ -294,7 +302,7 @@ def test_alt_hold_centred_throttle_holds_altitude_while_tilting():
     q_d = euler_to_q(0.0, -8 * DEG, 0.0)
 
     def tick(s):
-        s.handle(from_sys(encode.angles_override(1, 1, q_d, yaw_of(s), 0.0)))
+        s.handle(from_sys(encode.angles_override(1, 1, q_d, yaw_of(s), 0.0, stick_map(s))))
         s.handle(from_sys(encode.rc_override(1, 1, {3: 1500})))  # centred throttle
 
     run(sim, 3.0, tick)
