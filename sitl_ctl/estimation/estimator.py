@@ -69,7 +69,7 @@ from sitl_ctl.params import ParamError, require
 from sitl_ctl.records import (AttitudeSample, GpsSample, ImuSample, LocalPositionSample, MagSample,
                               VehicleState)
 
-__all__ = ["EstimatorKind", "EstimatorParams", "StateEstimator", "bench_estimator"]
+__all__ = ["EstimatorKind", "EstimatorParams", "StateEstimator", "bench_estimator", "warm_kernels"]
 
 
 class EstimatorKind(str, Enum):
@@ -367,6 +367,22 @@ class StateEstimator:
         else:
             p = gps.p_ned_m.copy()
         return VehicleState(t_s, p, v, st[ST_Q:ST_Q + 4].copy(), st[ST_GYRO:ST_GYRO + 3] - st[ST_B:ST_B + 3], ages)
+
+
+def warm_kernels() -> None:
+    """Load the ECF's compiled kernels (numba's cache, or a compile) on a scratch estimator.
+
+    The first compiled call in a process costs seconds (numba loads its registries). A live
+    session calls this before it asks for streams: paid at the first magnetometer sample
+    instead, it stalls the reading of the link while the preflight measures the stream rates.
+    """
+    est = StateEstimator(EstimatorKind.ECF, EstimatorParams(ecf=EcfParams(mag_field_ned=(0.2, 0.0, 0.4))))
+    g = np.array([0.0, 0.0, -est.params.ecf.g_m_s2])
+    est.on_mag(MagSample(0.0, np.array([0.2, 0.0, 0.4])))
+    for k in range(3):
+        est.on_imu(ImuSample(0.01 * k, np.zeros(3), g))
+    est.on_gps(GpsSample(0.02, 0.0, 0.0, 0.0, np.zeros(3), fix_type=3, satellites=10))
+    est.state(0.03)
 
 
 def bench_estimator(n: int = 5000, seed: int = 0) -> dict:

@@ -738,6 +738,11 @@ class Session:
             self.phase = Phase.CONNECT
             # Built before the first message so that it sees every input a replay will.
             self.pipeline = Pipeline(self.cfg)
+            if self.cfg.estimator == "ecf":  # before any stream: see warm_kernels
+                from sitl_ctl.estimation.estimator import warm_kernels
+
+                with _speak_if_slow(self._notice, "loading the estimator's compiled kernels"):
+                    warm_kernels()
             self._notice(f"connecting to {self.opts.url}; waiting for the vehicle's heartbeat (10 s)")
             self.link = self._open_link()
             reader_fd = self.link.fileno()
