@@ -11,7 +11,7 @@ import pytest
 from sitl_ctl import geo
 from sitl_ctl.estimation.ecf import EcfParams
 from sitl_ctl.estimation.estimator import EstimatorKind, EstimatorParams, StateEstimator, bench_estimator
-from sitl_ctl.estimation.gps import rc_alpha
+from sitl_ctl.estimation.gps import GpsFilterParams, rc_alpha
 from sitl_ctl.estimation.synthetic import quad_figure8, sensor_run, truth_state
 from sitl_ctl.frames import R_ib, q_log, qerr, qmul
 from sitl_ctl.model.sensors import SensorModel, SensorParams
@@ -150,14 +150,40 @@ def test_propagation_between_fixes_removes_the_sawtooth():
     _, _, rows_p = run_pipeline("hover", 10.0, sp=sp, v_ned=v, every=2)
     _, _, rows_h = run_pipeline("hover", 10.0, sp=sp, v_ned=v, every=2,
                                 params=EstimatorParams(propagate_position=False))
+    _, _, rows_l = run_pipeline("hover", 10.0, sp=sp, v_ned=v, every=2,
+                                params=EstimatorParams(gps=GpsFilterParams(velocity_feedforward=False)))
     e_p = np.array([np.linalg.norm(s.p_ned_m - x[0:3]) for t, x, s in rows_p if t > 8])
     e_h = np.array([np.linalg.norm(s.p_ned_m - x[0:3]) for t, x, s in rows_h if t > 8])
-    # with propagation the error is the RC ramp lag only, constant: (1 - alpha) |v| T / alpha
+    e_l = np.array([np.linalg.norm(s.p_ned_m - x[0:3]) for t, x, s in rows_l if t > 8])
+    # the receiver's velocity carries the low-pass and the propagation: no lag at a steady velocity
+    assert e_p.max() < 1e-5
+    # the plain RC low-pass: the ramp lag, constant: (1 - alpha) |v| T / alpha
     a = rc_alpha(1.0 / sp.gps_rate_hz, EstimatorParams().gps.rc_s)
     # (after the filter's own start transient (1 - alpha)^k has died out)
-    np.testing.assert_allclose(e_p, (1 - a) * np.linalg.norm(v) / sp.gps_rate_hz / a, atol=1e-5)
-    # held: grows by |v| (latency + up to one GPS period) on top of it
+    np.testing.assert_allclose(e_l, (1 - a) * np.linalg.norm(v) / sp.gps_rate_hz / a, atol=1e-5)
+    # held: grows by |v| (latency + up to one GPS period)
     assert e_h.max() > e_p.max() + np.linalg.norm(v) * (sp.gps_latency_s + 0.9 / sp.gps_rate_hz)
+
+
+def test_velocity_between_fixes_follows_the_accelerometer():
+    """A figure-8 flown by the thesis's model (accelerating all the time): between fixes V is
+    the fix's plus the accelerometer's change since its epoch, not the fix's held (which is
+    the GPS latency plus up to a fix period old)."""
+    kw = dict(amp_x_m=2.0, amp_y_m=1.0, omega_rad_s=0.5)
+    ev = {}
+    for name, params in {"propagated": EstimatorParams(), "held": EstimatorParams(propagate_velocity=False)}.items():
+        est = StateEstimator("ecf", dataclasses.replace(params, mag_year=SP.mag_year), home=SP.home)
+        sm = SensorModel(SP, np.random.default_rng(4))
+        errs = []
+        for k in range(int(12 * SP.imu_rate_hz)):
+            t = k / SP.imu_rate_hz
+            x, a = quad_figure8(t, **kw)
+            feed(est, sm.poll(t, x, a))
+            if t > 6.0 and k % 4 == 0:
+                errs.append(np.linalg.norm(est.state(t).v_ned_m_s - x[3:6]))
+        ev[name] = rms(errs)
+    print(f"velocity error rms (m/s): {ev}")
+    assert ev["propagated"] < 0.5 * ev["held"]
 
 
 def test_bad_input_counted_through_the_estimator():

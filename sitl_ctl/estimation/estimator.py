@@ -11,11 +11,17 @@ controller's rate:
 - ``EstimatorKind.TRUTH``: pass-through of the latest LocalPositionSample (P, V) and
   AttitudeSample (Q, omega): the simulator's truth, or an autopilot's own estimate.
 
-Between GPS fixes the position is propagated with the velocity estimate,
-P(t) = P_f + V (t - t_fix), from the fix's epoch (which also bridges the GPS latency),
-for at most ``propagate_max_s``; then it is held (and its age shows it is stale). Set
-``propagate_position = false`` to hold P_f. The low-pass's own lag (about RC) is not
-compensated.
+Between GPS fixes the velocity and position are propagated from the fix's epoch (which
+also bridges the GPS latency), for at most ``propagate_max_s``; then they are held (and the
+GPS age shows they are stale). The velocity (``propagate_velocity``, a choice beyond the
+thesis) by the accelerometer seen through the ECF's attitude, as the GPS aiding below
+integrates it: V(t) = V_fix + S(t) - S(t_fix) + g e3 (t - t_fix), S = integral of
+R(Q̂) f (2.31), (4.2); the position by the mean of the two, P(t) = P_f + (V_fix + V(t))
+(t - t_fix) / 2. A held receiver velocity is 0.1 s (the receiver's latency) plus up to a
+fix period old: at 5 Hz on ArduCopter's SITL, 0.25-0.45 s, through which a position
+controller damps its motion on a velocity that is not the vehicle's. Without the S history
+(gravity aiding off, or the fix outside it) V is held and P(t) = P_f + V (t - t_fix). Set
+``propagate_position = false`` to hold P_f and V.
 
 ``ages_s`` gives, for each input the kind uses, t_s minus the time of its latest accepted
 sample (math.inf if none yet): "imu", "mag", "gps" for ECF (plus "local_position" once one
@@ -82,6 +88,7 @@ class EstimatorParams:
     ecf: EcfParams = field(default_factory=EcfParams)
     gps: GpsFilterParams = field(default_factory=GpsFilterParams)
     propagate_position: bool = True
+    propagate_velocity: bool = True  # V between fixes from the accelerometer (module docstring)
     propagate_max_s: float = 0.5
     accel_compensation: bool = False
     accel_compensation_max_age_s: float = 1.0
@@ -181,6 +188,7 @@ class StateEstimator:
         self._S_ix = np.zeros(2, dtype=np.int64)
         self._ecf_only = self.kind is EstimatorKind.ECF and not self.params.accel_compensation
         self._aid_prev: tuple[float, np.ndarray] | None = None
+        self._S_fix: np.ndarray | None = None  # S at the latest fix's epoch (velocity propagation)
         self._ga_b = None
         self._ga_e = None
         self._rc_aid = 1.0 / (2.0 * math.pi * self.params.aid_cutoff_hz)
@@ -285,6 +293,7 @@ class StateEstimator:
                 self._set_field(self._field_tracker.on_fix(s.lat_deg, s.lon_deg, s.alt_m, s.fix_type))
             if self.params.gravity_aiding:
                 self._aid(float(s.t_s), s.v_ned_m_s)
+            self._S_fix = self._S_at(float(s.t_s)) if self.params.propagate_velocity else None
         return ok
 
     def on_local_position(self, s: LocalPositionSample) -> bool:
@@ -363,7 +372,16 @@ class StateEstimator:
         v = gps.v_ned_m_s.copy()
         if self.params.propagate_position and gps.ready:
             h = min(max(t_s - gps.t_fix_s, 0.0), self.params.propagate_max_s)
-            p = gps.p_ned_m + v * h
+            s_fix = self._S_fix
+            if s_fix is not None and t_s - gps.t_fix_s <= self.params.propagate_max_s:
+                # V(t) = V_fix + S(t) - S(t_fix) + g e3 (t - t_fix), S up to the newest IMU sample
+                h_imu = max(t_imu - gps.t_fix_s, 0.0)
+                v_fix = v
+                v = v_fix + (self._E[0:3] - s_fix)
+                v[2] += self.params.ecf.g_m_s2 * h_imu
+                p = gps.p_ned_m + 0.5 * (v_fix + v) * h
+            else:
+                p = gps.p_ned_m + v * h
         else:
             p = gps.p_ned_m.copy()
         return VehicleState(t_s, p, v, st[ST_Q:ST_Q + 4].copy(), st[ST_GYRO:ST_GYRO + 3] - st[ST_B:ST_B + 3], ages)

@@ -13,6 +13,13 @@ and gives neither its cutoff nor its discrete form. Choices made here:
 - Velocity: the receiver's NED velocity when the fix carries one (Doppler velocity is
   already smooth and is not delayed by this filter); otherwise the difference of
   consecutive filtered positions, passed through the same RC low-pass.
+- ``velocity_feedforward`` (default on) when the fix carries a velocity: the low-pass
+  acts on the position's departure from the path the receiver's velocity predicts,
+      p_pred = p_f,k-1 + (v_k-1 + v_k) dt_k / 2,   p_f,k = p_pred + alpha_k (p_k - p_pred),
+  the discrete form of RC p_f' = RC v + (p - p_f): GPS position noise is still smoothed
+  with the same cutoff, but a vehicle moving at a steady velocity is not followed RC
+  behind. The plain RC low-pass lags a ramp by RC |v| (0.53 s at 0.3 Hz: 1 m at 2 m/s),
+  which a position controller flying a circle on this estimate tracks as if it were true.
 - Acceleration (for the ECF's optional compensation): differences of that velocity,
   low-passed with ``accel_cutoff_hz``.
 - Local frame: NED about ``home`` (given, or the first fix), flat earth (sitl_ctl.geo).
@@ -51,6 +58,7 @@ class GpsFilterParams:
     max_jump_m: float = 50.0  # a fix this far from the filtered position is an outlier
     reinit_after: int = 5  # consecutive outliers after which the filter restarts there
     min_fix_type: int = 3  # MAVLink GPS_FIX_TYPE_3D_FIX
+    velocity_feedforward: bool = True  # the receiver's velocity carries the low-pass (module docstring)
 
     def __post_init__(self) -> None:
         require(math.isfinite(self.cutoff_hz) and self.cutoff_hz > 0, f"cutoff_hz must be > 0, got {self.cutoff_hz}")
@@ -148,7 +156,10 @@ class GpsFilter:
         self._outliers = 0
         alpha = rc_alpha(dt, self._rc)
         p_prev = self.p_ned_m
+        if v is not None and self.params.velocity_feedforward:
+            p_prev = p_prev + 0.5 * (self._v_prev + v) * dt  # the path the velocity predicts
         p_f = p_prev + alpha * (p - p_prev)  # RC low-pass, exact ZOH form
+        p_prev = self.p_ned_m
         if v is not None:
             v_new = v
         else:

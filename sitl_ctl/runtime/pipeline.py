@@ -44,7 +44,7 @@ from sitl_ctl.control.altitude import AltitudeMode
 from sitl_ctl.runtime.outputs import AnglesSettings, MotorsSettings, OutputMode, RatesSettings
 
 __all__ = ["PipelineConfig", "Pipeline", "TickError", "AutopilotEstimator", "AnchoredReference", "CONSUMED_TYPES",
-           "decode_message", "is_command", "replay_events"]
+           "IMU_TYPES", "imu_for_autopilot", "decode_message", "is_command", "replay_events"]
 
 
 class TickError(RuntimeError):
@@ -80,6 +80,12 @@ class PipelineConfig:
     # stamped when the fix arrived, a compass reading the mean of the last 0.1 s), or "auto":
     # ardupilot for an ArduPilot vehicle, as-stamped otherwise, fixed at its first message.
     sensor_timing: str = "as-stamped"
+    # Which IMU message feeds the estimator (one IMU: two would interleave two sensors'
+    # samples): SCALED_IMU, RAW_IMU (ArduPilot fills it in SCALED_IMU's units, microsecond
+    # stamps), HIGHRES_IMU (PX4, SI), SCALED_IMU2/3; "auto": the one the session asks for
+    # (SCALED_IMU from ArduPilot, HIGHRES_IMU from PX4), set before the first message, and in
+    # a replay without a session the first IMU message in the log.
+    imu: str = "auto"
 
     def __post_init__(self) -> None:
         OutputMode(self.output)
@@ -96,6 +102,8 @@ class PipelineConfig:
                              "throttle to the pilot (in ALT_HOLD the autopilot holds the altitude on it)")
         if self.sensor_timing not in ("as-stamped", "ardupilot", "auto"):
             raise ValueError(f"sensor_timing must be as-stamped, ardupilot or auto, got {self.sensor_timing!r}")
+        if self.imu != "auto" and self.imu not in IMU_TYPES:
+            raise ValueError(f"imu must be auto or one of {', '.join(IMU_TYPES)}, got {self.imu!r}")
         if self.autopilot not in ("ardupilot", "px4"):
             raise ValueError(f"autopilot must be 'ardupilot' or 'px4', got {self.autopilot!r}")
         if self.time_base not in ("wall", "lockstep"):
@@ -126,8 +134,16 @@ class PipelineConfig:
 # The messages a pipeline consumes (what the session requests); everything else is ignored,
 # so that, e.g., ArduPilot's default GLOBAL_POSITION_INT (the EKF's, not a GNSS fix) never
 # reaches the estimator as a GPS sample. Replay decodes exactly these.
-CONSUMED_TYPES = frozenset({"ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SCALED_IMU", "GPS_RAW_INT",
-                            "RC_CHANNELS", "MANUAL_CONTROL"})  # MANUAL_CONTROL: PX4's pilot input
+# The IMU messages, in the order "auto" prefers them in a log (PipelineConfig.imu).
+IMU_TYPES = ("SCALED_IMU", "RAW_IMU", "HIGHRES_IMU", "SCALED_IMU2", "SCALED_IMU3")
+CONSUMED_TYPES = frozenset({"ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GPS_RAW_INT",
+                            "RC_CHANNELS", "MANUAL_CONTROL", *IMU_TYPES})  # MANUAL_CONTROL: PX4's pilot input
+
+
+def imu_for_autopilot(autopilot: str) -> str:
+    """The IMU message a live session asks for: PX4 streams HIGHRES_IMU (SI, its IMU's own
+    sample stamps); ArduPilot SCALED_IMU (ms stamps; RAW_IMU is in its SRn stream groups)."""
+    return "HIGHRES_IMU" if autopilot == "px4" else "SCALED_IMU"
 
 
 def decode_message(msg, decoder=None):
@@ -312,6 +328,7 @@ class Pipeline:
         self._local_position_is_input = config.estimator != "ecf"
         self._lockstep = config.time_base == "lockstep"
         self._row_keys: dict[tuple[str, str], str] = {}
+        self._imu_type: str | None = None if config.imu == "auto" else config.imu
         self._bind()
 
     def _bind(self) -> None:
@@ -394,22 +411,31 @@ class Pipeline:
         self.decoder.mag_delay_s = float(timing.get("mag_delay_s", 0.0))
 
     def resolve_sensor_timing(self, autopilot: str) -> None:
-        """Settle ``sensor_timing="auto"`` for the vehicle's autopilot ("ardupilot", "px4",
-        ...) before its first message is fed, so that a replay built from the final config
-        decodes every message as the live pipeline did."""
-        if self.config.sensor_timing != "auto":
+        """Settle ``sensor_timing="auto"`` and ``imu="auto"`` for the vehicle's autopilot
+        ("ardupilot", "px4", ...) before its first message is fed, so that a replay built
+        from the final config decodes every message as the live pipeline did."""
+        if self.config.sensor_timing != "auto" and self.config.imu != "auto":
             return
         if self.messages_in:
             raise RuntimeError("the sensor timing is fixed once messages have been fed")
-        self.config = replace(self.config, sensor_timing="ardupilot" if autopilot == "ardupilot" else "as-stamped")
-        self._apply_sensor_timing()
+        if self.config.sensor_timing == "auto":
+            self.config = replace(self.config, sensor_timing="ardupilot" if autopilot == "ardupilot" else "as-stamped")
+            self._apply_sensor_timing()
+        if self.config.imu == "auto":
+            self.config = replace(self.config, imu=imu_for_autopilot(autopilot))
+            self._imu_type = self.config.imu
 
     def on_message(self, t_rx_s: float, msg) -> None:
         """Feed one received message (t_rx_s unused by the math: see the module docstring)."""
         if msg.get_srcSystem() != self.config.target_system:
             return
-        if msg.get_type() not in CONSUMED_TYPES:  # = decode_message(msg, self.decoder), inlined
+        mtype = msg.get_type()
+        if mtype not in CONSUMED_TYPES:  # = decode_message(msg, self.decoder), inlined
             return
+        if mtype in IMU_TYPES and mtype != self._imu_type:
+            if self._imu_type is not None:
+                return  # another IMU (or the same one in other units): one source only
+            self._imu_type = mtype  # "auto" in a log: the first IMU message it holds
         recs = self.decoder.decode(msg)
         if not recs:
             return

@@ -241,14 +241,21 @@ def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = Tru
     elif pilot != "RC_CHANNELS":  # PX4 passes its pilot input on as it comes: a GCS joystick's 20 Hz
         s[pilot] = min(s.pop("RC_CHANNELS"), 20.0)
     if cfg.estimator == "ecf":
-        s["SCALED_IMU"] = r
+        s[imu_stream(cfg)] = r
     return s
+
+
+def imu_stream(cfg: PipelineConfig, autopilot: str = "ardupilot") -> str:
+    """The IMU message the ECF reads (PipelineConfig.imu, settled for the vehicle at connect)."""
+    from sitl_ctl.runtime.pipeline import imu_for_autopilot
+
+    return cfg.imu if cfg.imu != "auto" else imu_for_autopilot(autopilot)
 
 
 # Streams whose staleness ends a session (GPS_RAW_INT is checked in preflight only).
 def stale_checked(cfg: PipelineConfig, rc: bool = True, pilot: str = "RC_CHANNELS") -> tuple[str, ...]:
     # ecf: the filter's inputs (the GPS fix's age is checked on the estimate, ``gps_stale_s``)
-    s = ["SCALED_IMU"] if cfg.estimator == "ecf" else ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"]
+    s = [imu_stream(cfg)] if cfg.estimator == "ecf" else ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"]
     if cfg.output != OutputMode.ANGLES.value and rc:
         s.append(pilot)
     return tuple(s)
@@ -350,7 +357,8 @@ class Session:
             if self.pipeline is not None and self.pipeline.config.target_system != tsys:
                 self.pipeline.set_vehicle_params(self.pipeline.config.vehicle_params, tsys,
                                                  self.link.target_component)
-            if self.pipeline is not None and self.pipeline.config.sensor_timing == "auto" and self.link.vehicle:
+            if (self.pipeline is not None and self.link.vehicle
+                    and "auto" in (self.pipeline.config.sensor_timing, self.pipeline.config.imu)):
                 self.pipeline.resolve_sensor_timing(self.link.vehicle.autopilot)
                 self.cfg = self.pipeline.config
             mtype = msg.get_type()
