@@ -11,6 +11,9 @@ and writes one PNG per figure it has data for:
     euler.png               roll, pitch, yaw of Q (2.29) and of Q_d       Fig 4.8
     angular_velocities.png  omega and the rate command omega_alpha        Fig 4.9
     attitude_compare.png    our attitude beside the autopilot's (replay)  --
+    attitude_accuracy.png   replay --estimator ecf: our attitude's error against the
+                            autopilot's and SIMSTATE, the autopilot's against SIMSTATE
+                            (plot_attitude_accuracy, from replay/accuracy.py) --
     commands.png            thrust, torque, PWM (replayed beside recorded)--
     stick_commands.png      what the output mode sent (cmd.*: sticks, rates) --
     replayed_vs_recorded.png a replay's commands beside the session's        --
@@ -296,6 +299,37 @@ def plot_run(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None, o
     _prefixed(P, "est.", "estimator.png", "Estimator internals", 1.0, "")
     _prefixed(P, "loop.", "loop_timing.png", "Loop timing", 1e3, "ms")
     return P.written
+
+
+def plot_attitude_accuracy(series: Mapping[str, Any], out_dir: str | Path, title: str = "") -> list[Path]:
+    """attitude_accuracy.png: roll, pitch, yaw differences (deg, wrapped to +-180) of our
+    estimate against the autopilot's own and, when the log has SIMSTATE, of ours and the
+    autopilot's against the simulator's truth; ``series`` as AttitudeJudge.report(series=True)
+    gives it (``_series``). Returns the path written, or [] with nothing to draw."""
+    ap, sim = series.get("autopilot"), series.get("simstate")
+    lines = []  # (label, t, difference rad (n, 3), style)
+    t0 = math.inf
+    if ap is not None and len(ap["t_s"]):
+        lines.append((f"ours - autopilot ({ap.get('source', 'ATTITUDE')})", ap["t_s"],
+                      ap["ours_rpy_rad"] - ap["other_rpy_rad"], "-"))
+    if sim is not None and len(sim["t_s"]):
+        lines.append(("ours - SIMSTATE (truth)", sim["t_s"], sim["ours_rpy_rad"] - sim["other_rpy_rad"], "-"))
+        lines.append(("autopilot - SIMSTATE", sim["t_s"], sim["autopilot_rpy_rad"] - sim["other_rpy_rad"], ":"))
+    if not lines:
+        return []
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = min(float(np.min(t)) for _, t, _, _ in lines)
+    fig = _Figure(f"Attitude error of the estimate — {title}" if title else "Attitude error of the estimate", 3)
+    for i, ax in enumerate(fig.axes):
+        for label, t, d, style in lines:
+            stride = max(1, math.ceil(len(t) / MAX_POINTS))
+            err = (np.degrees(np.asarray(d)[::stride, i]) + 180.0) % 360.0 - 180.0
+            rms = float(np.sqrt(np.mean(err ** 2)))
+            ax.plot(np.asarray(t)[::stride] - t0, err, style, label=f"{label}, rms {rms:.2f}°", linewidth=1.0)
+        ax.axhline(0.0, color="k", linewidth=0.6)
+        ax.set_ylabel(f"{EULER[i]} error (deg)")
+    return [fig.save(out_dir / "attitude_accuracy.png", "vehicle time since the first compared sample (s)")]
 
 
 def _commands(P: _Plotter) -> None:

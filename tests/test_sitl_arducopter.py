@@ -146,6 +146,29 @@ def test_trajectory_is_tracked(arducopter_hover, trajectory, duration, rmse_m, m
     _assert_handed_back(f, t_exit, alt0)
 
 
+def test_circle_on_our_estimator_within_a_few_times_the_autopilots(arducopter_hover):
+    """The same 5 m circle at 2 m/s on the autopilot's estimate and on our complementary
+    filter (``--estimator ecf``: SCALED_IMU, the compass in it, GPS_RAW_INT). The goal is ecf
+    within 2x the autopilot's RMSE (tools/sitl_ecf_circle.py measures it: ~1x as the
+    flights print it, ~2x against the EKF3's position, docs/estimator-sitl.md); asserted
+    loosely, 3x against the EKF3's position, because both flights share a loaded machine."""
+    from sitl_ctl.replay.accuracy import tracking_against_autopilot
+
+    f = arducopter_hover
+    res = {}
+    for est in ("autopilot", "ecf"):
+        alt0 = _hovering(f)
+        d, code, out, t_exit = _fly(f, f"circle-{est}", "--engage-now", "--estimator", est,
+                                    "--trajectory", "circle:radius=5,speed=2", "--duration", "18")
+        assert code == 0 and d["end_reason"] == "duration" and not d["diverged"], out
+        res[est] = (d, tracking_against_autopilot(f.log_dir / f"circle-{est}" / "log"))
+        print(est, "rmse", d["rmse_position_m"], "max tilt", d["max_tilt_deg"], "against the EKF3", res[est][1])
+        _assert_handed_back(f, t_exit, alt0)
+    (ap, ap_t), (ecf, ecf_t) = res["autopilot"], res["ecf"]
+    assert ecf_t["rmse_m"] < 3.0 * max(ap_t["rmse_m"], 0.05) and ecf["rmse_position_m"] < 3.0 * max(ap["rmse_position_m"], 0.05)
+    assert ecf_t["estimate_rms_m"] < 0.3  # our position against the EKF3's (the offset between origins removed)
+
+
 @pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "sigint"), (signal.SIGTERM, "sigterm")],
                          ids=["sigint", "sigterm"])
 def test_signal_hands_back(arducopter_hover, sig, reason):

@@ -27,6 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "tests")]
 from sitl_arducopter import _field, fly_cmd, fly_env  # noqa: E402
 
+from sitl_ctl.replay.accuracy import tracking_against_autopilot  # noqa: E402
+
 CIRCLE = "circle:radius=5,speed=2"
 
 
@@ -42,7 +44,9 @@ def fly(field, out: Path, estimator: str, duration_s: float, trajectory: str = C
     d = json.loads(js.read_text()) if js.exists() else {}
     d["exit_code"] = p.returncode
     d["log_dir"] = str(out / "log")
-    if p.returncode != 0:
+    if p.returncode == 0:
+        d["against_autopilot"] = tracking_against_autopilot(out / "log")
+    else:
         d.setdefault("end_reason", "?")
         d["output"] = (p.stdout + p.stderr)[-2000:]
     return d
@@ -75,20 +79,27 @@ def main(argv=None) -> int:
                            for k in ("rmse_position_m", "max_position_error_m", "max_tilt_deg")}
                     print(f"{est:9s} exit {d['exit_code']} ({d.get('end_reason')}): rmse "
                           f"{num['rmse_position_m']:.3f} m, max {num['max_position_error_m']:.3f} m, "
-                          f"max tilt {num['max_tilt_deg']:.1f} deg", flush=True)
+                          f"max tilt {num['max_tilt_deg']:.1f} deg" + (
+                              "; against the autopilot's position: rmse {rmse_m:.3f} m, max {max_m:.3f} m, "
+                              "our estimate {estimate_rms_m:.3f} m rms".format(**d["against_autopilot"])
+                              if "against_autopilot" in d else ""), flush=True)
                     if d["exit_code"] != 0:
                         print(d.get("output", ""), file=sys.stderr)
-    ok = {e: [d["rmse_position_m"] for d in v if d["exit_code"] == 0] for e, v in flights.items()}
-    if not ok["autopilot"] or not ok["ecf"]:
+    good = {e: [d for d in v if d["exit_code"] == 0] for e, v in flights.items()}
+    if not good["autopilot"] or not good["ecf"]:
         print("a flight failed: no ratio")
         return 1
-    mean = {e: sum(v) / len(v) for e, v in ok.items()}
+    mean = {e: sum(d["rmse_position_m"] for d in v) / len(v) for e, v in good.items()}
+    mean_ap = {e: sum(d["against_autopilot"]["rmse_m"] for d in v) / len(v) for e, v in good.items()}
     ratio = mean["ecf"] / mean["autopilot"]
-    print(f"circle {CIRCLE}, {args.duration:g} s: rmse autopilot {mean['autopilot']:.3f} m, ecf {mean['ecf']:.3f} m; "
-          f"ecf / autopilot = {ratio:.2f} (goal <= 2)")
+    ratio_ap = mean_ap["ecf"] / mean_ap["autopilot"]
+    print(f"circle {CIRCLE}, {args.duration:g} s, mean of {args.repeat}: rmse (as fly prints it) autopilot "
+          f"{mean['autopilot']:.3f} m, ecf {mean['ecf']:.3f} m, ecf / autopilot = {ratio:.2f}; against the "
+          f"autopilot's position: {mean_ap['autopilot']:.3f} m, {mean_ap['ecf']:.3f} m, ratio {ratio_ap:.2f} (goal <= 2)")
     if args.json is not None:
-        args.json.write_text(json.dumps({"flights": flights, "mean_rmse_m": mean, "ratio": ratio}, indent=2,
-                                        default=str))
+        args.json.write_text(json.dumps({"flights": flights, "mean_rmse_m": mean, "ratio": ratio,
+                                         "mean_rmse_against_autopilot_m": mean_ap, "ratio_against_autopilot": ratio_ap},
+                                        indent=2, default=str))
     return 0
 
 

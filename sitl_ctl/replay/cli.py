@@ -22,7 +22,9 @@ from sitl_ctl.runtime.outputs import OutputMode
 @click.option("--output", type=click.Choice([m.value for m in OutputMode]), default=None,
               help="Output mode to encode (default: the session's, or angles).")
 @click.option("--estimator", type=click.Choice(["autopilot", "ecf"]), default=None,
-              help="autopilot: the vehicle's ATTITUDE_QUATERNION + LOCAL_POSITION_NED; ecf: our filter on the IMU.")
+              help="autopilot: the vehicle's ATTITUDE_QUATERNION + LOCAL_POSITION_NED; ecf: our filter on the IMU, "
+                   "its attitude judged against the autopilot's and SIMSTATE (JSON attitude_accuracy, "
+                   "--plot attitude_accuracy.png).")
 @click.option("--trajectory", type=TrajectoryParam(), default=None,
               help="Reference, anchored where the vehicle is at the first tick; it replaces the session's "
                    "(name and keys; default: the session's, or hover): " + trajectory_help())
@@ -80,6 +82,7 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
         res["ratio_to_pymavlink"] = (res["msgs_per_s"] / raw["msgs_per_s"]) if raw["msgs_per_s"] and res["msgs_per_s"] else None
     out = Report(json_path)
     log = res.pop("_runlog", None)
+    att_series = res.pop("_attitude_series", None)
     r = res["reader"]
     if res["messages"] == 0:
         raise click.ClickException(f"{tlog}: no MAVLink frame in {r['skipped_bytes']} bytes: not a telemetry log "
@@ -110,6 +113,14 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
     if res.get("attitude_vs_autopilot_deg", {}).get("n"):
         a = res["attitude_vs_autopilot_deg"]
         out.echo(f"  our attitude vs the autopilot's: rms {a['rms']:.3f} deg, max {a['max']:.3f} deg")
+    acc = res.get("attitude_accuracy") or {}
+    for key, what in (("vs_autopilot", "ours vs the autopilot's"), ("vs_simstate", "ours vs SIMSTATE (truth)"),
+                      ("autopilot_vs_simstate", "the autopilot's vs SIMSTATE")):
+        a = acc.get(key)
+        if a:
+            out.echo(f"  attitude, {what}: rms roll {a['roll_rms_deg']:.2f}, pitch {a['pitch_rms_deg']:.2f}, "
+                     f"yaw {a['yaw_rms_deg']:.2f} deg (max {a['roll_max_deg']:.2f}, {a['pitch_max_deg']:.2f}, "
+                     f"{a['yaw_max_deg']:.2f}) over {a['duration_s']:.1f} s")
     if res["recorded_commands"]:
         out.echo(f"  recorded commands: {res['recorded_commands']}, equal to the replay: {res['commands_equal']}, "
                    f"max |difference| {res['max_abs_command_diff']}")
@@ -128,5 +139,9 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
             from sitl_ctl.plot import plot_run
 
             paths = plot_run(log.arrays(), log.meta, plot_dir)
+            if att_series:
+                from sitl_ctl.plot import plot_attitude_accuracy, run_title
+
+                paths += plot_attitude_accuracy(att_series, plot_dir, run_title(log.meta))
             out.echo(f"  {len(paths)} figures in {plot_dir}")
     out.write_json(json.dumps(jsonable(res), indent=2, default=str))

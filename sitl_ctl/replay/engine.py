@@ -43,6 +43,7 @@ import click
 import numpy as np
 
 from sitl_ctl.control.registry import DEFAULT_CONTROLLER
+from sitl_ctl.replay.accuracy import JUDGED_TYPES, AttitudeJudge
 from sitl_ctl.replay.tlog import TlogReader, TlogStats, TlogWriter, pymavlink_parse_rate
 from sitl_ctl.runtime.outputs import OutputMode
 
@@ -91,13 +92,15 @@ def _pipeline_section(data: Any) -> dict | None:
     return None
 
 
-def detect_vehicle(buf: bytes, scan_bytes: int = 4 << 20) -> tuple[int, int] | None:
-    """(system, component) of the first autopilot HEARTBEAT in the log's first bytes."""
-    from sitl_ctl.link.connection import is_vehicle_heartbeat
+def detect_vehicle(buf: bytes, scan_bytes: int = 4 << 20, autopilot: bool = False):
+    """(system, component) of the first autopilot HEARTBEAT in the log's first bytes
+    (``autopilot``: and its autopilot, "ardupilot", "px4" or "other")."""
+    from sitl_ctl.link.connection import is_vehicle_heartbeat, vehicle_info_from_heartbeat
 
     for _t, m in TlogReader(buf[:scan_bytes], types=["HEARTBEAT"]):
         if is_vehicle_heartbeat(m):
-            return m.get_srcSystem(), m.get_srcComponent()
+            ids = (m.get_srcSystem(), m.get_srcComponent())
+            return (*ids, vehicle_info_from_heartbeat(m, 0.0).autopilot) if autopilot else ids
     return None
 
 
@@ -118,7 +121,7 @@ def _has_companion_commands(buf: bytes) -> bool:
 
 # What the pipeline's estimator needs before it can tick (for the message when it never can).
 _NEEDS = {"autopilot": "ATTITUDE_QUATERNION (or ATTITUDE) and LOCAL_POSITION_NED (or GLOBAL_POSITION_INT)",
-          "ecf": "SCALED_IMU and a position (LOCAL_POSITION_NED or GPS_RAW_INT)"}
+          "ecf": "an IMU (SCALED_IMU, RAW_IMU, HIGHRES_IMU or SCALED_IMU2/3) with its compass, and GPS_RAW_INT"}
 
 
 class _Derive:
@@ -315,15 +318,20 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
     derive = _Derive.for_log(TlogReader(data, types=[]), consumed) if ticks == "rate" else None
     # Decode what the pipeline uses and the commands; the autopilot's attitude only when a
     # log is kept (it is logged, not used); everything else is CRC-checked and counted only.
+    # ecf: our attitude judged against the autopilot's and SIMSTATE (replay/accuracy.py)
+    ecf = (dict(overrides or {}).get("estimator") or (cfg_d or {}).get("estimator")) == "ecf"
     types = consumed | ({"ATTITUDE", "ATTITUDE_QUATERNION"} if keep_log else set()) | \
-        (derive.sources if derive is not None else set())
+        (derive.sources if derive is not None else set()) | (set(JUDGED_TYPES) if ecf else set())
     reader = TlogReader(data, types=sorted(types), gap_s=gap_s, clock_jump_s=clock_jump_s)
     cfg_all = dict(cfg_d or {})
+    autopilot = None
     if cfg_d is None:
-        ids = detect_vehicle(reader.buf)
+        ids = detect_vehicle(reader.buf, autopilot=True)
         if ids is not None:
             cfg_all.setdefault("target_system", ids[0])
             cfg_all.setdefault("target_component", ids[1])
+            autopilot = ids[2]
+            cfg_all.setdefault("sensor_timing", "auto")  # the stamps as that autopilot means them
     if ticks == "rate":
         cfg_all["time_base"] = "wall"  # no vehicle lockstep here: the log's clock
     over = {k: v for k, v in dict(overrides or {}).items() if v is not None}
@@ -333,6 +341,9 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
     try:
         config = PipelineConfig.from_dict(cfg_all)
         pipeline = Pipeline(config)
+        if config.sensor_timing == "auto":  # (the IMU stays auto: the first one the log holds)
+            pipeline.resolve_sensor_timing(autopilot or "other", imu=False)
+            config = pipeline.config
     except click.ClickException:
         raise
     except Exception as exc:
@@ -427,6 +438,7 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
                     row["command"] = _command_values(_f32(ours, mav))
             log.append(row)
 
+    judge = AttitudeJudge() if config.estimator == "ecf" else None
     ap_msg = [None, None]  # newest ATTITUDE_QUATERNION, ATTITUDE from the vehicle
     message_errors = 0
     message_error_first: str | None = None
@@ -458,6 +470,8 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
                 if message_error_first is None:
                     message_error_first = f"t = {t:.6f} s, {msg._type}: {type(exc).__name__}: {exc}"
                 mt = msg._type
+            if judge is not None:
+                judge.see(msg, pipeline.estimator, pipeline.t_vehicle_s)
             if mt == "ATTITUDE_QUATERNION":
                 ap_msg[0] = msg
             elif mt == "ATTITUDE":
@@ -515,6 +529,9 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
         "ticks": produced + tick_errors,
         "reader": st.to_dict(),
     }
+    if judge is not None:
+        out["attitude_accuracy"] = judge.report(series=keep_log) | {"imu": pipeline.imu_type}
+        out["_attitude_series"] = out["attitude_accuracy"].pop("_series", None)
     if log is not None:
         out["_runlog"] = log
         if len(log):

@@ -410,18 +410,18 @@ class Pipeline:
         self.decoder.gps_delay_s = float(timing.get("gps_delay_s", 0.0))
         self.decoder.mag_delay_s = float(timing.get("mag_delay_s", 0.0))
 
-    def resolve_sensor_timing(self, autopilot: str) -> None:
-        """Settle ``sensor_timing="auto"`` and ``imu="auto"`` for the vehicle's autopilot
-        ("ardupilot", "px4", ...) before its first message is fed, so that a replay built
-        from the final config decodes every message as the live pipeline did."""
-        if self.config.sensor_timing != "auto" and self.config.imu != "auto":
+    def resolve_sensor_timing(self, autopilot: str, imu: bool = True) -> None:
+        """Settle ``sensor_timing="auto"`` and (``imu``) ``imu="auto"`` for the vehicle's
+        autopilot ("ardupilot", "px4", ...) before its first message is fed, so that a replay
+        built from the final config decodes every message as the live pipeline did."""
+        if self.config.sensor_timing != "auto" and (self.config.imu != "auto" or not imu):
             return
         if self.messages_in:
             raise RuntimeError("the sensor timing is fixed once messages have been fed")
         if self.config.sensor_timing == "auto":
             self.config = replace(self.config, sensor_timing="ardupilot" if autopilot == "ardupilot" else "as-stamped")
             self._apply_sensor_timing()
-        if self.config.imu == "auto":
+        if self.config.imu == "auto" and imu:
             self.config = replace(self.config, imu=imu_for_autopilot(autopilot))
             self._imu_type = self.config.imu
 
@@ -464,6 +464,11 @@ class Pipeline:
                 est.on_gps(r)
             elif isinstance(r, RcSample):
                 self.rc = r
+
+    @property
+    def imu_type(self) -> str | None:
+        """The IMU message the estimator reads (None: none has arrived under imu="auto")."""
+        return self._imu_type
 
     @property
     def ready(self) -> bool:
