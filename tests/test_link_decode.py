@@ -52,6 +52,29 @@ def test_highres_imu_si_and_nan_magnetometer_keeps_the_imu():
     assert recs[0].t_s == pytest.approx(3.0)
 
 
+def test_highres_imu_compass_reading_is_new_only_where_fields_updated_says_so():
+    """PX4 repeats the last compass reading in every HIGHRES_IMU and marks a new one with
+    fields_updated bits 6-8: a repeat is no sample, however much the vehicle turned since;
+    a new reading equal to the last one still is one."""
+    d = Decoder()
+
+    def msg(t_us, fu, mag=(0.2, 0.01, -0.5)):
+        return wire(mavlink.MAVLink_highres_imu_message(t_us, 0.0, 0.0, -9.8, 0.0, 0.0, 0.0, *mag,
+                                                        0, 0, 0, 0, fu))
+
+    new, imu_only = 0x1FF, 0x03F  # accel+gyro+mag, accel+gyro
+    kinds = [[type(r).__name__ for r in d.decode(msg(1_000_000 + 4000 * k, fu))]
+             for k, fu in enumerate([new, imu_only, imu_only, new, imu_only])]
+    assert kinds == [["ImuSample", "MagSample"], ["ImuSample"], ["ImuSample"], ["ImuSample", "MagSample"],
+                     ["ImuSample"]]
+    recs = Decoder().decode(msg(2_000_000, new))
+    assert recs[1].t_s == pytest.approx(2.0)
+    np.testing.assert_allclose(recs[1].field_body, [0.2, 0.01, -0.5], rtol=1e-6)
+    # a sender that leaves fields_updated empty: judged by value, as the other IMU messages
+    e = Decoder()
+    assert [len(e.decode(msg(3_000_000 + 4000 * k, 0))) for k in range(3)] == [2, 1, 1]
+
+
 def test_attitude_quaternion_is_the_projects_q():
     d = Decoder()
     q = euler_to_q(0.1, -0.2, 2.0)

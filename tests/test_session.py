@@ -377,6 +377,15 @@ def test_preflight_refuses_wrong_mode_and_rates_without_guid_options(stub, tmp_p
     assert res.releases_sent == 0 and not stub.override_log  # never sent a thing
 
 
+def test_preflight_names_a_missing_stream_and_what_it_is_for(stub, tmp_path, monkeypatch):
+    """This peer accepts SET_MESSAGE_INTERVAL for SCALED_IMU but never sends one (it has no
+    IMU stream): --estimator ecf is refused before engage, naming the stream and its use."""
+    res = _run(_session(stub, tmp_path, cfg={"estimator": "ecf"}), monkeypatch)
+    assert res.end_reason == "preflight_failed", res.detail
+    assert res.detail.startswith("no SCALED_IMU from the vehicle") and "complementary filter" in res.detail
+    assert res.releases_sent == 0 and not stub.override_log
+
+
 def test_dry_run_sends_nothing(stub, tmp_path, monkeypatch):
     res = _run(_session(stub, tmp_path, duration_s=1.0, cfg={"dry_run": True}), monkeypatch)
     assert res.end_reason == "duration" and res.ticks >= 99

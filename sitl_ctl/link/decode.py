@@ -10,7 +10,7 @@ compares it with the receive time to know each measurement's age and the link la
 | ATTITUDE             | AttitudeSample           | ZYX Euler rad -> Q by (2.28); rad/s             |
 | SCALED_IMU(2,3)      | ImuSample + MagSample    | mG -> m/s^2 (x 9.80665e-3), mrad/s -> rad/s, mgauss |
 | RAW_IMU              | ImuSample + MagSample    | ArduPilot fills it in SCALED_IMU's units (GCS_Common.cpp send_raw_imu: accel*1000/GRAVITY_MSS, gyro*1000, mag mgauss); other autopilots send ADC counts, so decode it only from ArduPilot |
-| HIGHRES_IMU          | ImuSample + MagSample    | m/s^2, rad/s, gauss (already SI-ish)            |
+| HIGHRES_IMU          | ImuSample + MagSample    | m/s^2, rad/s, gauss; PX4: time_usec the IMU sample's own (since boot), accel/gyro its integrated IMU less the EKF's bias estimate, a new compass reading where fields_updated has bits 6-8 (PX4 repeats the last one otherwise) |
 | GLOBAL_POSITION_INT  | GpsSample                | degE7 -> deg, mm -> m (AMSL), cm/s NED -> m/s   |
 | GPS_RAW_INT          | GpsSample                | degE7, mm AMSL; v None (no vertical speed), or (vel, cog, v_D = 0) with gps_raw_velocity |
 | LOCAL_POSITION_NED   | LocalPositionSample      | m, m/s NED                                      |
@@ -58,10 +58,12 @@ MAG_REPEAT_S = 0.095
 # a stamp is the measurement's time, as the embedded vehicle sends it). Both are measured on
 # the recorded SITL flight by tests/test_sitl_estimation.py:
 # - gps_delay_s: GPS_RAW_INT's velocity lags the EKF's time-aligned GLOBAL_POSITION_INT
-#   velocity by 0.1 s (the receiver's latency; ArduPilot's SITL GPS lag is 100 ms);
+#   velocity by 0.1 s +- 0.03 (the receiver's latency; ArduPilot's SITL GPS lag is 100 ms);
+#   within that, 0.08 s puts our position closest to SIMSTATE's (0.015 m RMS horizontal,
+#   0.026 m at 0.1 s, 0.043 m at 0.06 s; tools/sitl_estimation_report.py);
 # - mag_delay_s: a compass reading is the mean of the samples accumulated over the 0.1 s
 #   since the previous read, i.e. centred half a read period before it appears.
-ARDUPILOT_TIMING = {"gps_delay_s": 0.1, "mag_delay_s": 0.05}
+ARDUPILOT_TIMING = {"gps_delay_s": 0.08, "mag_delay_s": 0.05}
 # A time_usec this large is UNIX epoch time (MAVLink allows either), not time since boot.
 _EPOCH_USEC_THRESHOLD = 1.0e15  # ~31 years of uptime
 
@@ -188,14 +190,18 @@ class Decoder:
         self._mag_last[key] = (mag, t)
         return t - self.mag_delay_s
 
-    def _imu_pair(self, key, t, acc, gyro, mag):
+    def _imu_pair(self, key, t, acc, gyro, mag, mag_new: bool | None = None):
+        """``mag_new``: the message says whether its compass reading is new (HIGHRES_IMU's
+        fields_updated); None: judged by ``_mag_reading``."""
         if t is None or not _finite(*acc, *gyro, *mag):
             return None
         if max(abs(c) for c in acc) > _MAX_ACCEL_M_S2 or max(abs(c) for c in gyro) > _MAX_GYRO_RAD_S:
             return None
         out = [ImuSample(t, np.array(gyro), np.array(acc))]
+        if mag_new is False:
+            return out
         if any(c != 0.0 for c in mag):  # all-zero field = no compass
-            t_mag = self._mag_reading(key, t, mag)
+            t_mag = t - self.mag_delay_s if mag_new else self._mag_reading(key, t, mag)
             if t_mag is not None:
                 out.append(MagSample(t_mag, np.array(mag)))
         return out
@@ -222,7 +228,13 @@ class Decoder:
         mag = (float(m.xmag), float(m.ymag), float(m.zmag))
         if not _finite(*mag):
             mag = (0.0, 0.0, 0.0)  # PX4 sends NaN for a missing magnetometer: keep the IMU
-        return self._imu_pair(m.get_type(), self._t_us(m), acc, gyro, mag)
+        # PX4 (mavlink HIGHRES_IMU stream) sets bits 0-5 on every message and bits 6-8 when
+        # vehicle_magnetometer published a new reading since the last message; otherwise the
+        # magnetometer fields repeat the last reading. A sender that leaves the bitmap empty
+        # is judged by value (_mag_reading).
+        fu = int(getattr(m, "fields_updated", 0) or 0)
+        mag_new = bool(fu & 0x1C0) if fu & 0x3F else None
+        return self._imu_pair(m.get_type(), self._t_us(m), acc, gyro, mag, mag_new)
 
     # -- position --------------------------------------------------------------------
     @staticmethod

@@ -53,7 +53,7 @@ from sitl_ctl.runlog import RunLog
 from sitl_ctl.runtime.loop import LockstepTicker, WallClockTicker, realtime_priority
 from sitl_ctl.link.encode import rc_release
 from sitl_ctl.runtime.outputs import OutputError, OutputMode, check_rates_allowed
-from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, TickError
+from sitl_ctl.runtime.pipeline import IMU_TYPES, Pipeline, PipelineConfig, TickError
 
 
 HEARTBEAT_PERIOD_S = 1.0  # autopilots send HEARTBEAT at 1 Hz
@@ -243,6 +243,19 @@ def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = Tru
     if cfg.estimator == "ecf":
         s[imu_stream(cfg)] = r
     return s
+
+
+def stream_purpose(name: str, cfg: PipelineConfig) -> str:
+    """What the session reads a stream for (the preflight's words when it is missing)."""
+    ecf = cfg.estimator == "ecf"
+    if name in IMU_TYPES:
+        return "the complementary filter's gyro, accelerometer and compass (--estimator ecf)"
+    return {"ATTITUDE_QUATERNION": "the autopilot's attitude" + (" (logged beside ours)" if ecf else ""),
+            "LOCAL_POSITION_NED": "the autopilot's position" + (" (logged beside ours)" if ecf else ""),
+            "GPS_RAW_INT": ("the complementary filter's position and ground velocity" if ecf
+                            else "the GPS fix check"),
+            "RC_CHANNELS": "the pilot's sticks, throttle and engage switch",
+            "MANUAL_CONTROL": "the pilot's sticks (PX4)"}.get(name, "the session")
 
 
 def imu_stream(cfg: PipelineConfig, autopilot: str = "ardupilot") -> str:
@@ -617,8 +630,16 @@ class Session:
         slow = [f"{n} {rates[n]:.1f} Hz < {need[n]:.1f}" for n in streams if rates[n] < need[n]]
         if info.is_px4 and any(x.startswith("MANUAL_CONTROL") for x in slow):
             raise PreflightError(_px4_no_pilot(self.cfg, self.opts.engage_now))
+        missing = [n for n in streams if not times[n]]
+        if missing:
+            raise PreflightError(
+                f"no {', '.join(missing)} from the vehicle in {self.opts.stream_check_s + 0.2:g} s after asking for "
+                f"{'it' if len(missing) == 1 else 'them'} (SET_MESSAGE_INTERVAL accepted); needed for "
+                + "; ".join(f"{n}: {stream_purpose(n, self.cfg)}" for n in missing))
         if slow:
             raise PreflightError("streams below 70% of the requested rate: " + "; ".join(slow))
+        if self.cfg.estimator == "ecf":
+            self._check_compass(imu_stream(self.cfg))
         if self.opts.require_gps:
             fix = self._gps_fix  # newest GPS_RAW_INT fix_type
             if fix is None or fix < 3:
@@ -627,6 +648,17 @@ class Session:
         self.pipeline.set_vehicle_params(params, link.target_system, link.target_component,
                                          "px4" if info.is_px4 else "ardupilot")
         self.cfg = self.pipeline.config
+
+    def _check_compass(self, imu: str) -> None:
+        """The ECF's heading needs the compass the IMU message carries ([27]'s magnetometer)."""
+        latest = self._latest.get(imu)
+        if latest is None:
+            return
+        m = latest[1]
+        mag = [float(getattr(m, k)) for k in ("xmag", "ymag", "zmag")]
+        if not all(math.isfinite(v) for v in mag) or all(v == 0.0 for v in mag):
+            raise PreflightError(f"{imu} carries no magnetometer (xmag, ymag, zmag = {mag}): --estimator ecf "
+                                 "needs the vehicle's compass for its heading")
 
     _gps_fix: int | None = None
     _override_watch = None  # runtime.failsafe.ForeignOverrideWatch while we override RC (angles)
