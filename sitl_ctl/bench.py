@@ -477,6 +477,9 @@ def format_table(r: dict) -> str:
         row("ECF vs SIMSTATE, SITL log: yaw RMS", f"{o['yaw_rms_deg']:.2f} °", "attitude_yaw")
         row("  EKF3 on the same log: roll / pitch / yaw", f"{e['roll_rms_deg']:.2f} / {e['pitch_rms_deg']:.2f} / "
             f"{e['yaw_rms_deg']:.2f} °")
+        row("ECF vs SIMSTATE, SITL log: horizontal RMS", f"{o['horizontal_rms_m']:.3f} m",
+            note=f"  (EKF3's GLOBAL_POSITION_INT {_fmt(e.get('horizontal_rms_m'), 3)} m; the flown circle's "
+                 "ratio to the autopilot estimate: tools/sitl_ecf_circle.py)")
     lp = r.get("loop", {})
     for rate in ("200", "400"):
         v = lp.get(rate, {}) if not na(lp) else lp
