@@ -242,3 +242,66 @@ def test_px4_hold_flies_on_a_gcs_joysticks_throttle(px4_airborne, tmp_path):
           f"MPC_THR_HOVER {hover:g}; {d['end_reason']}: {d['end_detail']}")
     assert d["end_reason"] == "duration" and d["preflight"]["released_to"] in ("LOITER", "POSCTL")
     assert abs(a["cmd.thrust"] - hover).max() < 0.01
+
+
+def test_px4_highres_imu_units_clock_and_compass(px4_sitl):
+    """What the ECF reads on PX4: HIGHRES_IMU decoded in SI (at rest: |f| = g, no rotation),
+    stamped on the vehicle's boot clock (beside ATTITUDE's time_boot_ms), one compass sample
+    per new reading (fields_updated bits 6-8), and a field in gauss whose inclination and
+    intensity are the World Magnetic Model's where PX4 says it is (GPS_RAW_INT)."""
+    import math
+
+    import numpy as np
+
+    from sitl_ctl.estimation.magfield import decimal_year, wmm_field
+    from sitl_ctl.frames import qrotate_body_to_ned
+    from sitl_ctl.link.connection import mavlink, open_link
+    from sitl_ctl.link.decode import Decoder
+    from sitl_ctl.records import ImuSample, MagSample
+
+    dec = Decoder()
+    hr, imu, mag, att, gps, q = [], [], [], [], None, None
+    with open_link(px4_sitl.offboard_url) as link:
+        link.wait_heartbeat(10.0)
+        link.set_message_interval(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 100.0)
+        t_end = time.monotonic() + 4.0
+        while time.monotonic() < t_end:
+            for _, m in link.recv_nonblocking():
+                mt = m.get_type()
+                if mt == "HIGHRES_IMU":
+                    hr.append(m)
+                    for r in dec.decode(m):
+                        if isinstance(r, ImuSample):
+                            imu.append(r)
+                        elif isinstance(r, MagSample):
+                            mag.append((r, q))  # with the newest attitude, to take it to NED
+                elif mt == "ATTITUDE":
+                    att.append((m.time_boot_ms * 1e-3, hr[-1].time_usec * 1e-6 if hr else math.nan))
+                elif mt == "ATTITUDE_QUATERNION":
+                    q = np.array([m.q1, m.q2, m.q3, m.q4])
+                elif mt == "GPS_RAW_INT" and m.fix_type >= 3:
+                    gps = m
+            time.sleep(0.005)
+    assert len(hr) > 150 and len(imu) == len(hr) and gps is not None, (len(hr), gps)
+    t = np.array([m.time_usec for m in hr]) * 1e-6
+    assert np.all(np.diff(t) > 0)
+    rate = (len(t) - 1) / (t[-1] - t[0])
+    new = sum(1 for m in hr if m.fields_updated & 0x1C0)
+    print(f"HIGHRES_IMU {rate:.0f} Hz on the vehicle clock, new compass readings {new} of {len(hr)}")
+    # the boot clock: HIGHRES_IMU's newest stamp within 0.1 s of ATTITUDE's when it arrives
+    lag = [a - h for a, h in att if math.isfinite(h)]
+    assert lag and max(abs(x) for x in lag) < 0.1, lag[:5]
+    acc = np.array([s.accel_m_s2 for s in imu])
+    gyro = np.array([s.gyro_rad_s for s in imu])
+    assert abs(np.median(np.linalg.norm(acc, axis=1)) - 9.81) < 0.3 and np.median(acc[:, 2]) < -9.0
+    assert np.median(np.linalg.norm(gyro, axis=1)) < 0.05
+    assert 0 < len(mag) == new < len(hr)  # a repeated reading is no sample
+    pairs = [(r, qq) for r, qq in mag if qq is not None]
+    assert pairs
+    f_ned = np.array([qrotate_body_to_ned(qq, s.field_body) for s, qq in pairs])
+    incl = np.degrees(np.arctan2(f_ned[:, 2], np.hypot(f_ned[:, 0], f_ned[:, 1])))
+    wmm = wmm_field(gps.lat * 1e-7, gps.lon * 1e-7, gps.alt * 1e-3, decimal_year(time.time()))
+    print(f"field {np.median(np.linalg.norm(f_ned, axis=1)):.3f} G, inclination {np.median(incl):.1f} deg; "
+          f"WMM there {wmm.intensity_gauss:.3f} G, {wmm.inclination_deg:.1f} deg")
+    assert abs(np.median(incl) - wmm.inclination_deg) < 5.0
+    assert abs(np.median(np.linalg.norm(f_ned, axis=1)) / wmm.intensity_gauss - 1.0) < 0.15
