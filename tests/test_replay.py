@@ -484,3 +484,72 @@ def test_garbled_but_crc_valid_values_never_crash_the_replay(tmp_path):
         out = replay_file(path, overrides={"controller": "cascade", "output": output}, rate_hz=50.0)
         assert out["messages"] > len(frames)
         assert out["commands"] + out["tick_errors"] > 0
+
+
+def test_replay_on_ecf_reports_our_attitude_against_the_autopilots(tmp_path):
+    """The engine's report on a short autopilot log (no SIMSTATE): against the autopilot's
+    ATTITUDE_QUATERNION only; nothing judged before the filter's first 5 s."""
+    from sitl_ctl.replay.engine import replay_file, synthetic_tlog
+
+    path = tmp_path / "ap.tlog"
+    synthetic_tlog(path, 7.0)
+    acc = replay_file(path, overrides={"estimator": "ecf"}, rate_hz=20.0)["attitude_accuracy"]
+    a = acc["vs_autopilot"]
+    assert a["source"] == "ATTITUDE_QUATERNION" and acc["imu"] == "SCALED_IMU"
+    assert 50 < a["n"] < 250 and a["duration_s"] < 2.0  # ~1.8 s at 100 Hz after the 5 s skip
+    assert acc["vs_simstate"] is None and acc["autopilot_vs_simstate"] is None
+
+
+def test_attitude_accuracy_figure_draws_what_it_is_given(tmp_path):
+    from sitl_ctl.plot import plot_attitude_accuracy
+
+    t = np.linspace(0.0, 10.0, 200)
+    z = np.zeros((200, 3))
+    d = np.column_stack([0.01 * np.sin(t), 0.02 * np.cos(t), np.full(200, 0.05)])
+    series = {"autopilot": {"t_s": t, "ours_rpy_rad": d, "other_rpy_rad": z, "source": "ATTITUDE"},
+              "simstate": {"t_s": t, "ours_rpy_rad": d, "other_rpy_rad": z, "autopilot_rpy_rad": z}}
+    (png,) = plot_attitude_accuracy(series, tmp_path, "test")
+    assert png.name == "attitude_accuracy.png" and png.stat().st_size > 10_000
+    assert plot_attitude_accuracy({"autopilot": None, "simstate": None}, tmp_path / "none") == []
+
+
+@pytest.mark.slow
+def test_replay_on_ecf_judges_our_attitude_against_the_autopilots_in_json_and_figure(tmp_path):
+    """An autopilot log (SCALED_IMU, ATTITUDE_QUATERNION, GPS_RAW_INT, no SIMSTATE) replayed
+    on --estimator ecf: ``attitude_accuracy`` against the autopilot's, none against SIMSTATE,
+    printed, and drawn with --plot (attitude_accuracy.png)."""
+    from click.testing import CliRunner
+
+    from sitl_ctl.cli import main
+    from sitl_ctl.replay.engine import synthetic_tlog
+
+    path = tmp_path / "ap.tlog"
+    synthetic_tlog(path, 12.0)
+    jpath, figs = tmp_path / "r.json", tmp_path / "figs"
+    r = CliRunner().invoke(main, ["replay", str(path), "--estimator", "ecf", "--json", str(jpath), "--plot", str(figs)])
+    assert r.exit_code == 0, r.output
+    acc = json.loads(jpath.read_text())["attitude_accuracy"]
+    a = acc["vs_autopilot"]
+    assert a["source"] == "ATTITUDE_QUATERNION" and a["n"] > 100 and a["duration_s"] > 4.0
+    assert {"roll_rms_deg", "pitch_rms_deg", "yaw_rms_deg", "angle_rms_deg"} <= set(a) and acc["imu"] == "SCALED_IMU"
+    # the synthetic tilt is exact and the IMU's noise small: roll and pitch agree closely
+    assert a["roll_rms_deg"] < 2.0 and a["pitch_rms_deg"] < 2.0
+    assert acc["vs_simstate"] is None and acc["autopilot_vs_simstate"] is None
+    assert "attitude, ours vs the autopilot's" in r.output and "SIMSTATE" not in r.output
+    assert (figs / "attitude_accuracy.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_replay_on_ecf_of_the_recorded_sitl_flight_meets_the_goals_against_simstate():
+    """The recorded ArduCopter SITL flight through the live pipeline: our attitude against
+    SIMSTATE within the goals (roll, pitch <= 0.5 deg, yaw <= 3 deg RMS), the EKF3's beside."""
+    from sitl_ctl.replay.engine import replay_file
+
+    res = replay_file(Path(__file__).parent / "data" / "arducopter_sitl_flight.tlog", overrides={"estimator": "ecf"})
+    acc = res["attitude_accuracy"]
+    ours, ekf = acc["vs_simstate"], acc["autopilot_vs_simstate"]
+    print({k: {m: round(v[m], 3) for m in ("roll_rms_deg", "pitch_rms_deg", "yaw_rms_deg")} for k, v in
+           (("ours", ours), ("ekf3", ekf), ("ours vs ekf3", acc["vs_autopilot"]))})
+    assert res["config"]["sensor_timing"] == "ardupilot" and ours["n"] > 2000
+    assert ours["roll_rms_deg"] <= 0.5 and ours["pitch_rms_deg"] <= 0.5 and ours["yaw_rms_deg"] <= 3.0
+    assert ekf["yaw_rms_deg"] < 3.0 and acc["vs_autopilot"]["n"] > 2000
