@@ -6,9 +6,10 @@ Boots one SITL (tests/sitl_arducopter.py: the pilot takes off to 5 m and holds t
 at mid in ALT_HOLD), then runs ``sitl-ctl fly --output angles --engage-now --trajectory
 circle:radius=5,speed=2`` as a user would, once per estimator (and ``--repeat`` times), and
 prints one line per flight and the ratio of the mean RMSEs. The goal is ecf / autopilot <= 2.
-The RMSE is the one each flight prints: the reference against the position the session's own
-estimate holds; ``--truth`` also prints the error against the vehicle's EKF3 position, which
-the ArduCopter SIMSTATE in the session's tlog confirms to a few centimetres.
+Two RMSEs per flight: the one ``fly`` prints (the reference against the session's own
+estimate), and the one against the autopilot's EKF position in the session's tlog
+(``replay.accuracy.tracking_against_autopilot``), which for ``ecf`` includes our estimate's
+own error.
 
     PYTHONPATH=. nice -n 10 .venv/bin/python tools/sitl_ecf_circle.py --sitl DIR/arducopter-sitl
 
