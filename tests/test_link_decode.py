@@ -75,6 +75,19 @@ def test_highres_imu_compass_reading_is_new_only_where_fields_updated_says_so():
     assert [len(e.decode(msg(3_000_000 + 4000 * k, 0))) for k in range(3)] == [2, 1, 1]
 
 
+def test_gps_raw_int_without_a_stamp_takes_the_newest_vehicle_time():
+    """PX4 SIH sends GPS_RAW_INT with time_usec = 0: stamped at the newest vehicle time seen
+    (its arrival), so that every fix is newer than the last; a 0 at boot is still 0."""
+    d = Decoder()
+    fix = lambda: wire(mavlink.MAVLink_gps_raw_int_message(0, 3, -353632610, 1491652299, 584000,  # noqa: E731
+                                                           100, 100, 0, 0, 10))
+    assert d.decode(fix())[0].t_s == 0.0  # at boot: a stamp like any other
+    d.decode(wire(mavlink.MAVLink_attitude_message(61_780, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
+    assert d.decode(fix())[0].t_s == pytest.approx(61.78)
+    d.decode(wire(mavlink.MAVLink_attitude_message(61_980, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
+    assert d.decode(fix())[0].t_s == pytest.approx(61.98)
+
+
 def test_attitude_quaternion_is_the_projects_q():
     d = Decoder()
     q = euler_to_q(0.1, -0.2, 2.0)

@@ -12,7 +12,7 @@ compares it with the receive time to know each measurement's age and the link la
 | RAW_IMU              | ImuSample + MagSample    | ArduPilot fills it in SCALED_IMU's units (GCS_Common.cpp send_raw_imu: accel*1000/GRAVITY_MSS, gyro*1000, mag mgauss); other autopilots send ADC counts, so decode it only from ArduPilot |
 | HIGHRES_IMU          | ImuSample + MagSample    | m/s^2, rad/s, gauss; PX4: time_usec the IMU sample's own (since boot), accel/gyro its integrated IMU less the EKF's bias estimate, a new compass reading where fields_updated has bits 6-8 (PX4 repeats the last one otherwise) |
 | GLOBAL_POSITION_INT  | GpsSample                | degE7 -> deg, mm -> m (AMSL), cm/s NED -> m/s   |
-| GPS_RAW_INT          | GpsSample                | degE7, mm AMSL; v None (no vertical speed), or (vel, cog, v_D = 0) with gps_raw_velocity |
+| GPS_RAW_INT          | GpsSample                | degE7, mm AMSL; v None (no vertical speed), or (vel, cog, v_D = 0) with gps_raw_velocity; time_usec 0 (PX4 SIH) = no stamp: the newest vehicle time |
 | LOCAL_POSITION_NED   | LocalPositionSample      | m, m/s NED                                      |
 | RC_CHANNELS          | RcSample                 | us; UINT16_MAX (unused) -> 0                    |
 | MANUAL_CONTROL       | RcSample                 | PX4's pilot input (RC or joystick) as RC us: ch1 roll 1500 + 0.4 y, ch2 pitch 1500 - 0.4 x, ch3 throttle 1100 + 0.8 z (z 0..1000), ch4 yaw 1500 + 0.4 r; stamped with the newest vehicle time (the message has none) |
@@ -66,6 +66,8 @@ MAG_REPEAT_S = 0.095
 ARDUPILOT_TIMING = {"gps_delay_s": 0.08, "mag_delay_s": 0.05}
 # A time_usec this large is UNIX epoch time (MAVLink allows either), not time since boot.
 _EPOCH_USEC_THRESHOLD = 1.0e15  # ~31 years of uptime
+# A time_usec of 0 once the vehicle has been up this long is no stamp, not the boot instant.
+_NO_STAMP_AFTER_S = 1.0
 
 
 def _finite(*vals) -> bool:
@@ -147,6 +149,10 @@ class Decoder:
         us = msg.time_usec
         if us >= _EPOCH_USEC_THRESHOLD:
             return self.last_boot_s  # epoch stamp: fall back to the newest boot time seen
+        if us == 0 and self.last_boot_s is not None and self.last_boot_s > _NO_STAMP_AFTER_S:
+            # no stamp: PX4 SIH's GPS_RAW_INT carries time_usec = 0 (its receiver has no UTC
+            # time): the newest vehicle time seen, i.e. its arrival
+            return self.last_boot_s
         t = us * 1.0e-6
         self.last_boot_s = t
         return t
