@@ -80,11 +80,12 @@ class PipelineConfig:
     # stamped when the fix arrived, a compass reading the mean of the last 0.1 s), or "auto":
     # ardupilot for an ArduPilot vehicle, as-stamped otherwise, fixed at its first message.
     sensor_timing: str = "as-stamped"
-    # Which IMU message feeds the estimator (one IMU: two would interleave two sensors'
-    # samples): SCALED_IMU, RAW_IMU (ArduPilot fills it in SCALED_IMU's units, microsecond
-    # stamps), HIGHRES_IMU (PX4, SI), SCALED_IMU2/3; "auto": the one the session asks for
-    # (SCALED_IMU from ArduPilot, HIGHRES_IMU from PX4), set before the first message, and in
-    # a replay without a session the first IMU message in the log.
+    # Which IMU message feeds the ECF (one IMU: two would interleave two sensors' samples):
+    # SCALED_IMU, RAW_IMU (ArduPilot fills it in SCALED_IMU's units, microsecond stamps),
+    # HIGHRES_IMU (PX4, SI), SCALED_IMU2/3; "auto": the one the session asks for (SCALED_IMU
+    # from ArduPilot, HIGHRES_IMU from PX4), set before the first message, and in a replay
+    # without a session the first IMU message in the log. The autopilot estimator's omega
+    # takes SCALED_IMU under "auto".
     imu: str = "auto"
 
     def __post_init__(self) -> None:
@@ -328,7 +329,9 @@ class Pipeline:
         self._local_position_is_input = config.estimator != "ecf"
         self._lockstep = config.time_base == "lockstep"
         self._row_keys: dict[tuple[str, str], str] = {}
-        self._imu_type: str | None = None if config.imu == "auto" else config.imu
+        # (the autopilot estimator takes only SCALED_IMU's gyro for omega, as it always has)
+        self._imu_type: str | None = (config.imu if config.imu != "auto" else
+                                      "SCALED_IMU" if config.estimator == "autopilot" else None)
         self._bind()
 
     def _bind(self) -> None:
@@ -414,14 +417,15 @@ class Pipeline:
         """Settle ``sensor_timing="auto"`` and (``imu``) ``imu="auto"`` for the vehicle's
         autopilot ("ardupilot", "px4", ...) before its first message is fed, so that a replay
         built from the final config decodes every message as the live pipeline did."""
-        if self.config.sensor_timing != "auto" and (self.config.imu != "auto" or not imu):
+        if self.config.sensor_timing != "auto" and (self.config.imu != "auto" or not imu
+                                                    or self.config.estimator != "ecf"):
             return
         if self.messages_in:
             raise RuntimeError("the sensor timing is fixed once messages have been fed")
         if self.config.sensor_timing == "auto":
             self.config = replace(self.config, sensor_timing="ardupilot" if autopilot == "ardupilot" else "as-stamped")
             self._apply_sensor_timing()
-        if self.config.imu == "auto" and imu:
+        if self.config.imu == "auto" and imu and self.config.estimator == "ecf":
             self.config = replace(self.config, imu=imu_for_autopilot(autopilot))
             self._imu_type = self.config.imu
 
