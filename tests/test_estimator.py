@@ -165,6 +165,7 @@ def test_propagation_between_fixes_removes_the_sawtooth():
     assert e_h.max() > e_p.max() + np.linalg.norm(v) * (sp.gps_latency_s + 0.9 / sp.gps_rate_hz)
 
 
+@pytest.mark.slow
 def test_velocity_between_fixes_follows_the_accelerometer():
     """A figure-8 flown by the thesis's model (accelerating all the time): between fixes V is
     the fix's plus the accelerometer's change since its epoch, not the fix's held (which is

@@ -125,3 +125,21 @@ def test_params_validation():
     for bad in ({"cutoff_hz": 0.0}, {"cutoff_hz": float("inf")}, {"reinit_after": 0}, {"cutoff": 1.0}):
         with pytest.raises(ParamError):
             from_mapping(GpsFilterParams, bad)
+
+
+def test_receiver_velocity_carries_the_low_pass_no_ramp_lag():
+    """With the fixes' velocity fed forward the filter follows a steady ramp exactly (the plain
+    RC low-pass lags it by (1 - alpha) |v| T / alpha), and still smooths a position step."""
+    v = np.array([2.0, -1.0, 0.0])
+    ff, plain = GpsFilter(home=HOME), GpsFilter(GpsFilterParams(velocity_feedforward=False), home=HOME)
+    for k in range(60):
+        for f in (ff, plain):
+            f.on_local(local(0.2 * k, v * 0.2 * k, v))
+    t = 0.2 * 59
+    assert np.linalg.norm(ff.p_ned_m - v * t) < 1e-9
+    a = rc_alpha(0.2, GpsFilterParams().rc_s)
+    assert np.linalg.norm(plain.p_ned_m - v * t) == pytest.approx((1 - a) * np.linalg.norm(v) * 0.2 / a, rel=1e-3)
+    step = GpsFilter(home=HOME)
+    step.on_local(local(0.0, (0.0, 0.0, 0.0)))
+    step.on_local(local(0.2, (1.0, 0.0, 0.0)))  # a jump the (zero) velocity does not explain
+    assert step.p_ned_m[0] == pytest.approx(a)

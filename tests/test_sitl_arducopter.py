@@ -5,7 +5,9 @@ The vehicle, its EKF, its attitude loops and its override rules are ArduPilot's 
 command runs as a user runs it, in a subprocess, on SERIAL1; a pilot/GCS on SERIAL0 holds
 the throttle and watches the vehicle. What is checked is what the vehicle reports:
 
-- hover and a circle are tracked within a bound on the RMSE the command prints;
+- hover and a circle are tracked within a bound on the RMSE the command prints, and the
+  circle on our complementary filter (``--estimator ecf``) within 3x the autopilot
+  estimate's RMSE;
 - every exit (Ctrl-C, SIGTERM, the vehicle's heartbeat lost, a tracking error, the engage
   switch low) leaves the vehicle in ALT_HOLD, armed, holding its altitude, with our RC1/2/4
   overrides released: RC_CHANNELS back at the radio's 1500 us *before* the command exited,
