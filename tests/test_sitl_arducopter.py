@@ -5,7 +5,9 @@ The vehicle, its EKF, its attitude loops and its override rules are ArduPilot's 
 command runs as a user runs it, in a subprocess, on SERIAL1; a pilot/GCS on SERIAL0 holds
 the throttle and watches the vehicle. What is checked is what the vehicle reports:
 
-- hover and a circle are tracked within a bound on the RMSE the command prints;
+- hover and a circle are tracked within a bound on the RMSE the command prints, and the
+  circle on our complementary filter (``--estimator ecf``) within 3x the autopilot
+  estimate's RMSE;
 - every exit (Ctrl-C, SIGTERM, the vehicle's heartbeat lost, a tracking error, the engage
   switch low) leaves the vehicle in ALT_HOLD, armed, holding its altitude, with our RC1/2/4
   overrides released: RC_CHANNELS back at the radio's 1500 us *before* the command exited,
@@ -144,6 +146,29 @@ def test_trajectory_is_tracked(arducopter_hover, trajectory, duration, rmse_m, m
     print(name, "rmse", d["rmse_position_m"], "max", d["max_position_error_m"], "tilt", d["max_tilt_deg"])
     assert d["rmse_position_m"] < rmse_m and d["max_position_error_m"] < max_m and not d["diverged"]
     _assert_handed_back(f, t_exit, alt0)
+
+
+def test_circle_on_our_estimator_within_a_few_times_the_autopilots(arducopter_hover):
+    """The same 5 m circle at 2 m/s on the autopilot's estimate and on our complementary
+    filter (``--estimator ecf``: SCALED_IMU, the compass in it, GPS_RAW_INT). The goal is ecf
+    within 2x the autopilot's RMSE (tools/sitl_ecf_circle.py measures it: ~1x as the
+    flights print it, ~2x against the EKF3's position, docs/estimator-sitl.md); asserted
+    loosely, 3x against the EKF3's position, because both flights share a loaded machine."""
+    from sitl_ctl.replay.accuracy import tracking_against_autopilot
+
+    f = arducopter_hover
+    res = {}
+    for est in ("autopilot", "ecf"):
+        alt0 = _hovering(f)
+        d, code, out, t_exit = _fly(f, f"circle-{est}", "--engage-now", "--estimator", est,
+                                    "--trajectory", "circle:radius=5,speed=2", "--duration", "18")
+        assert code == 0 and d["end_reason"] == "duration" and not d["diverged"], out
+        res[est] = (d, tracking_against_autopilot(f.log_dir / f"circle-{est}" / "log"))
+        print(est, "rmse", d["rmse_position_m"], "max tilt", d["max_tilt_deg"], "against the EKF3", res[est][1])
+        _assert_handed_back(f, t_exit, alt0)
+    (ap, ap_t), (ecf, ecf_t) = res["autopilot"], res["ecf"]
+    assert ecf_t["rmse_m"] < 3.0 * max(ap_t["rmse_m"], 0.05) and ecf["rmse_position_m"] < 3.0 * max(ap["rmse_position_m"], 0.05)
+    assert ecf_t["estimate_rms_m"] < 0.3  # our position against the EKF3's (the offset between origins removed)
 
 
 @pytest.mark.parametrize("sig, reason", [(signal.SIGINT, "sigint"), (signal.SIGTERM, "sigterm")],

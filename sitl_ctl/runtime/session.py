@@ -53,7 +53,7 @@ from sitl_ctl.runlog import RunLog
 from sitl_ctl.runtime.loop import LockstepTicker, WallClockTicker, realtime_priority
 from sitl_ctl.link.encode import rc_release
 from sitl_ctl.runtime.outputs import OutputError, OutputMode, check_rates_allowed
-from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, TickError
+from sitl_ctl.runtime.pipeline import IMU_TYPES, Pipeline, PipelineConfig, TickError
 
 
 HEARTBEAT_PERIOD_S = 1.0  # autopilots send HEARTBEAT at 1 Hz
@@ -243,14 +243,34 @@ def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = Tru
     elif pilot != "RC_CHANNELS":  # PX4 passes its pilot input on as it comes: a GCS joystick's 20 Hz
         s[pilot] = min(s.pop("RC_CHANNELS"), 20.0)
     if cfg.estimator == "ecf":
-        s["SCALED_IMU"] = r
+        s[imu_stream(cfg)] = r
     return s
+
+
+def stream_purpose(name: str, cfg: PipelineConfig) -> str:
+    """What the session reads a stream for (the preflight's words when it is missing)."""
+    ecf = cfg.estimator == "ecf"
+    if name in IMU_TYPES:
+        return "the complementary filter's gyro, accelerometer and compass (--estimator ecf)"
+    return {"ATTITUDE_QUATERNION": "the autopilot's attitude" + (" (logged beside ours)" if ecf else ""),
+            "LOCAL_POSITION_NED": "the autopilot's position" + (" (logged beside ours)" if ecf else ""),
+            "GPS_RAW_INT": ("the complementary filter's position and ground velocity" if ecf
+                            else "the GPS fix check"),
+            "RC_CHANNELS": "the pilot's sticks, throttle and engage switch",
+            "MANUAL_CONTROL": "the pilot's sticks (PX4)"}.get(name, "the session")
+
+
+def imu_stream(cfg: PipelineConfig, autopilot: str = "ardupilot") -> str:
+    """The IMU message the ECF reads (PipelineConfig.imu, settled for the vehicle at connect)."""
+    from sitl_ctl.runtime.pipeline import imu_for_autopilot
+
+    return cfg.imu if cfg.imu != "auto" else imu_for_autopilot(autopilot)
 
 
 # Streams whose staleness ends a session (GPS_RAW_INT is checked in preflight only).
 def stale_checked(cfg: PipelineConfig, rc: bool = True, pilot: str = "RC_CHANNELS") -> tuple[str, ...]:
     # ecf: the filter's inputs (the GPS fix's age is checked on the estimate, ``gps_stale_s``)
-    s = ["SCALED_IMU"] if cfg.estimator == "ecf" else ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"]
+    s = [imu_stream(cfg)] if cfg.estimator == "ecf" else ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"]
     if cfg.output != OutputMode.ANGLES.value and rc:
         s.append(pilot)
     return tuple(s)
@@ -353,7 +373,8 @@ class Session:
             if self.pipeline is not None and self.pipeline.config.target_system != tsys:
                 self.pipeline.set_vehicle_params(self.pipeline.config.vehicle_params, tsys,
                                                  self.link.target_component)
-            if self.pipeline is not None and self.pipeline.config.sensor_timing == "auto" and self.link.vehicle:
+            if (self.pipeline is not None and self.link.vehicle
+                    and "auto" in (self.pipeline.config.sensor_timing, self.pipeline.config.imu)):
                 self.pipeline.resolve_sensor_timing(self.link.vehicle.autopilot)
                 self.cfg = self.pipeline.config
             mtype = msg.get_type()
@@ -608,8 +629,16 @@ class Session:
         slow = [f"{n} {rates[n]:.1f} Hz < {need[n]:.1f}" for n in streams if rates[n] < need[n]]
         if info.is_px4 and any(x.startswith("MANUAL_CONTROL") for x in slow):
             raise PreflightError(_px4_no_pilot(self.cfg, self.opts.engage_now))
+        missing = [n for n in streams if not times[n]]
+        if missing:
+            raise PreflightError(
+                f"no {', '.join(missing)} from the vehicle in {self.opts.stream_check_s + 0.2:g} s after asking for "
+                f"{'it' if len(missing) == 1 else 'them'} (SET_MESSAGE_INTERVAL accepted); needed for "
+                + "; ".join(f"{n}: {stream_purpose(n, self.cfg)}" for n in missing))
         if slow:
             raise PreflightError("streams below 70% of the requested rate: " + "; ".join(slow))
+        if self.cfg.estimator == "ecf":
+            self._check_compass(imu_stream(self.cfg))
         if self.opts.require_gps:
             fix = self._gps_fix  # newest GPS_RAW_INT fix_type
             if fix is None or fix < 3:
@@ -618,6 +647,17 @@ class Session:
         self.pipeline.set_vehicle_params(params, link.target_system, link.target_component,
                                          "px4" if info.is_px4 else "ardupilot")
         self.cfg = self.pipeline.config
+
+    def _check_compass(self, imu: str) -> None:
+        """The ECF's heading needs the compass the IMU message carries ([27]'s magnetometer)."""
+        latest = self._latest.get(imu)
+        if latest is None:
+            return
+        m = latest[1]
+        mag = [float(getattr(m, k)) for k in ("xmag", "ymag", "zmag")]
+        if not all(math.isfinite(v) for v in mag) or all(v == 0.0 for v in mag):
+            raise PreflightError(f"{imu} carries no magnetometer (xmag, ymag, zmag = {mag}): --estimator ecf "
+                                 "needs the vehicle's compass for its heading")
 
     _gps_fix: int | None = None
     _override_watch = None  # runtime.failsafe.ForeignOverrideWatch while we override RC (angles)
@@ -722,6 +762,11 @@ class Session:
             self.phase = Phase.CONNECT
             # Built before the first message so that it sees every input a replay will.
             self.pipeline = Pipeline(self.cfg)
+            if self.cfg.estimator == "ecf":  # before any stream: see warm_kernels
+                from sitl_ctl.estimation.estimator import warm_kernels
+
+                with _speak_if_slow(self._notice, "loading the estimator's compiled kernels"):
+                    warm_kernels()
             self._notice(f"connecting to {self.opts.url}; waiting for the vehicle's heartbeat (10 s)")
             self.link = self._open_link()
             reader_fd = self.link.fileno()
