@@ -82,6 +82,8 @@ SERVO_FUNCTION_MOTOR1 = 33  # Motor1..4 = 33..36
 SERVO_FUNCTION_RCIN1 = 51  # RCIN1..16 = 51..66: the RC input passed straight through
 SERVO_FUNCTION_RCIN16 = 66
 PWM_MOTOR_STOPPED_US = 1000.0  # disarmed, or an output with no motor function
+# MOT_THST_HOVER's limits (AP_MOTORS_THST_HOVER_MIN / _MAX), as the throttle curve uses it
+THST_HOVER_MIN, THST_HOVER_MAX = 0.125, 0.6875
 
 
 def clamp(v, lo, hi):
@@ -391,7 +393,7 @@ class ArduCopterStandin:
         exactly 0.5 and hence exactly MOT_THST_HOVER), then the expo curve."""
         ctl, mid = round(thr_ctl * 1000.0), self._throttle_mid()
         thr_in = ctl * 0.5 / mid if ctl < mid else 0.5 + (ctl - mid) * 0.5 / (1000 - mid)
-        thr_mid = clamp(float(self.param("MOT_THST_HOVER")), 0.125, 0.6875)
+        thr_mid = clamp(float(self.param("MOT_THST_HOVER")), THST_HOVER_MIN, THST_HOVER_MAX)
         expo = clamp(-(thr_mid - 0.5) / 0.375, -0.5, 1.0)
         return self._boosted(thr_in * (1.0 - expo) + expo * thr_in ** 3)
 

@@ -105,6 +105,7 @@ _TICK_TYPES = ("RC_CHANNELS_OVERRIDE", "SET_ATTITUDE_TARGET", "TIMESYNC")
 _BODY_RATE_IGNORE_BITS = (_M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,
                           _M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
                           _M.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+_Q_NORM_TOL = 1e-3  # |q| further from 1 than this: an ill-defined attitude target
 _UINT16_UNUSED = 65535  # UINT16_MAX: an RC channel not in use, a GPS field unknown
 _RC_CHANNELS_WIRE = 18  # RC_CHANNELS carries chan1..chan18
 _RSSI_UNKNOWN = 255
@@ -236,7 +237,7 @@ class VehicleSim(ArduCopterStandin):
         if not tm & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
             q = [float(c) for c in m.q]
             n = math.sqrt(sum(c * c for c in q))
-            if not (math.isfinite(n) and abs(n - 1.0) < 1e-3):
+            if not (math.isfinite(n) and abs(n - 1.0) < _Q_NORM_TOL):
                 self.clear_guided_target()  # "The attitude quaternion is ill-defined"
                 return
         if all(rates_ignored):
