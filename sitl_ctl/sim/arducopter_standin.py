@@ -1,7 +1,7 @@
 """The ArduCopter stand-in: the thesis's quadrotor and a small autopilot that flies it like ArduCopter.
 
-This is the aircraft side of the embedded vehicle, with no socket and no MAVLink message in
-it: the plant ((4.1)-(4.4), App. G motors and mixer, ``sitl_ctl.model``), its sensor models,
+This is the aircraft side of the embedded vehicle, with no socket and no MAVLink message
+handling in it (MAVLink appears only as the parameters' MAV_PARAM_TYPE): the plant ((4.1)-(4.4), App. G motors and mixer, ``sitl_ctl.model``), its sensor models,
 a simulated pilot (``pilot.py``) on the RC radio, ArduCopter's parameters for what it
 implements, and the flight modes. ``vehicle_endpoint.VehicleSim`` puts the MAVLink endpoint
 on top of it; what the endpoint decodes arrives here as plain calls (``set_armed``,

@@ -220,12 +220,14 @@ class VehicleSim(ArduCopterStandin):
                                                        msg.get_srcComponent()))
 
     def _on_rc_channels_override(self, m) -> None:
+        """GCS_MAVLINK::handle_rc_channels_override: from our GCS only, the 16 values to the stand-in."""
         if m.get_srcSystem() != self.gcs_sysid:
             self.stats["rc_override_rejected_sysid"] += 1
             return  # "Only accept control from our gcs"
         self.override_rc([int(getattr(m, f"chan{i + 1}_raw")) for i in range(N_RC)])
 
     def _on_set_attitude_target(self, m) -> None:
+        """GCS_MAVLINK_Copter::handle_message_set_attitude_target's checks; the stand-in reads the thrust."""
         if self.mode != GUIDED_NOGPS:
             return  # "exit if vehicle is not in Guided mode"
         tm = m.type_mask
