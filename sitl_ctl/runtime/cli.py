@@ -59,8 +59,6 @@ def print_summary(d: dict, err: bool = False) -> None:
         f"target {_fmt(lp.get('rate_hz_target'), ' Hz', 0)}  achieved {_fmt(lp.get('rate_hz_achieved'), ' Hz', 1)}"
         f"  jitter p50/p99 {_fmt(lp.get('jitter_p50_ms'), '', 3)}/{_fmt(lp.get('jitter_p99_ms'), ' ms', 3)}"
         f"  overruns {lp.get('overruns')}  latency p99 {_fmt(lp.get('latency_p99_ms'), ' ms', 3)}",
-        "  logs: " + ("  ".join(p for p in (d["tlog"], d["controller_log"]) if p and Path(p).exists())
-                      or "none written"),
     ]
     to = d.get("preflight", {}).get("takeoff")
     if to:
@@ -81,6 +79,9 @@ def print_summary(d: dict, err: bool = False) -> None:
                + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in sorted(rej.items())) if rej else "dropped none"))
     if d.get("preflight", {}).get("px4_offboard"):
         lines.insert(2, f"  px4: {d['preflight']['px4_offboard']}")
+    # last, so that a script can take every path after "logs:"
+    lines.append("  logs: " + ("  ".join(p for p in (d["tlog"], d["controller_log"]) if p and Path(p).exists())
+                               or "none written"))
     click.echo("\n".join(lines), err=err)
 
 
