@@ -84,3 +84,140 @@ def test_a_second_sender_on_our_channels_ends_the_session(tmp_path):
         veh.stop()
     assert res.end_reason == EndReason.FOREIGN_CONTROL.value, res.detail
     assert "another party overrides RC1" in res.detail and "1900 us" in res.detail
+
+
+def _vehicle_with_overrides_that_never_time_out(**kw):
+    """The embedded vehicle on the wall clock with RC_OVERRIDE_TIME = -1: an override stays
+    until it is released, so only our release can hand the sticks back."""
+    from sitl_ctl.link.connection import open_link
+    from sitl_ctl.link.params import ParamClient
+    from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
+
+    veh = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", start_mode="ALT_HOLD", **kw), mode="thread").start()
+    with open_link(veh.url, source_system=254) as link:
+        link.wait_heartbeat(10.0)
+        assert ParamClient(link).set("RC_OVERRIDE_TIME", -1.0) == -1.0
+    return veh
+
+
+@pytest.mark.integration
+def test_a_blocked_event_loop_is_released_by_the_watchdog(tmp_path):
+    """A callback that blocks the event loop (time.sleep in the tick hook): the watchdog
+    thread sends the release; the vehicle's RC_CHANNELS go back to the pilot's radio while
+    the loop is still blocked, and the session then ends as stalled with both logs readable."""
+    from sitl_ctl import runlog
+    from sitl_ctl.runtime.pipeline import PipelineConfig
+    from sitl_ctl.runtime.session import EndReason, Session, SessionOptions
+
+    veh = _vehicle_with_overrides_that_never_time_out()
+    sim = veh.server.sim
+    seen: dict = {}
+
+    def block(sess, res):
+        if seen or res.row["t_s"] - sess.pipeline.t_engage_s < 1.0:
+            return
+        seen["ours_before"] = [sim.override_active(c) for c in (1, 2, 4)]
+        give_up = time.monotonic() + 10.0  # a bound for a broken watchdog, not a timing goal
+        while not (released := all(sim.rc[c - 1] == sim.rc_radio[c - 1] and not sim.override_active(c)
+                                   for c in (1, 2, 4))) and time.monotonic() < give_up:
+            time.sleep(0.01)  # the event loop is stuck here, as in a blocking call
+        seen["released_while_blocked"] = released
+        seen["watchdog_fired"] = sess._watchdog.fired
+
+    try:
+        cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall")
+        opts = SessionOptions(url=veh.url, pipeline=cfg, log_dir=tmp_path / "log", engage_now=True, set_mode=True,
+                              duration_s=15.0, stream_check_s=0.5, tick_hook=block)
+        res = asyncio.run(Session(opts).run())
+    finally:
+        veh.stop()
+    assert seen["ours_before"] == [True, True, True] and seen["released_while_blocked"] and seen["watchdog_fired"]
+    assert res.end_reason == EndReason.STALLED.value and "watchdog thread released control" in res.detail, res.detail
+    assert res.loop["watchdog"]["fired"] and res.loop["watchdog"]["releases"] >= 1
+    arrays, meta = runlog.load(res.controller_log)
+    assert meta["end_reason"] == "stalled" and len(arrays["t_s"]) == res.ticks > 0
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(res.tlog)
+    releases = 0
+    while (m := mlog.recv_match(type="RC_CHANNELS_OVERRIDE")) is not None:
+        releases += [m.chan1_raw, m.chan2_raw, m.chan4_raw] == [0, 0, 0]
+    assert releases >= res.loop["watchdog"]["releases"]  # the watchdog's sends are in the tlog too
+
+
+def _target(thrust, mask=0):
+    from sitl_ctl.link.connection import mavlink
+
+    return mavlink.MAVLink_set_attitude_target_message(0, 1, 1, mask, [1, 0, 0, 0], 0.0, 0.0, 0.0, thrust)
+
+
+def _report(thrust):
+    from sitl_ctl.link.connection import mavlink
+
+    return mavlink.MAVLink_attitude_target_message(0, 0, [1, 0, 0, 0], 0.0, 0.0, 0.0, thrust)
+
+
+def test_attitude_targets_we_did_not_send_are_caught():
+    from sitl_ctl.runtime.failsafe import ForeignTargetWatch
+
+    w = ForeignTargetWatch()
+    assert w.seen_message(_report(0.9)) is None  # nothing sent yet
+    w.sent_message(_target(0.0, mask=64))  # thrust ignored: nothing to compare
+    assert w.seen_message(_report(0.9)) is None
+    for k in range(10):
+        w.sent_message(_target(0.40 + 0.001 * k))
+        assert w.seen_message(_report(0.40 + 0.001 * max(k - 2, 0))) is None  # a few ticks behind: ours
+    assert [w.seen_message(_report(0.9)) for _ in range(2)] == [None, None]
+    why = w.seen_message(_report(0.9))
+    assert why is not None and "thrust 0.9000" in why and "0.4000-0.4090" in why
+
+
+def test_a_heartbeat_with_our_identity_is_foreign():
+    from sitl_ctl.link.connection import mavlink
+    from sitl_ctl.runtime.failsafe import same_identity
+
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                           0, 0, 4, 3)
+    m = mav.parse_char(hb.pack(mav))
+    assert same_identity(m, 255, 191) is not None and "system 255 component 191" in same_identity(m, 255, 191)
+    assert same_identity(m, 255, 190) is None and same_identity(m, 1, 191) is None
+
+
+@pytest.mark.integration
+def test_a_second_sender_of_attitude_targets_ends_a_rates_session(tmp_path):
+    """rates: another process sending SET_ATTITUDE_TARGET (thrust 0.9) to the same vehicle
+    shows in its ATTITUDE_TARGET report; the session releases with the reason."""
+    from sitl_ctl.link.connection import mavlink, open_link
+    from sitl_ctl.link.params import ParamClient
+    from sitl_ctl.runtime.pipeline import PipelineConfig
+    from sitl_ctl.runtime.session import EndReason, Session, SessionOptions
+    from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
+
+    veh = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", start_mode="GUIDED_NOGPS"), mode="thread").start()
+    with open_link(veh.url, source_system=254) as link:
+        link.wait_heartbeat(10.0)
+        assert ParamClient(link).set("GUID_OPTIONS", 8.0) == 8.0
+    stop = threading.Event()
+
+    def intruder():  # another companion computer, before or after we engage
+        time.sleep(3.0)
+        with open_link(veh.url, source_system=254, source_component=191) as link:
+            while not stop.is_set():
+                link.send(_target(0.9, mask=7))  # body rates ignored: level, thrust 0.9
+                time.sleep(0.005)
+
+    th = threading.Thread(target=intruder, daemon=True)
+    th.start()
+    try:
+        cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall", output="rates")
+        opts = SessionOptions(url=veh.url, pipeline=cfg, log_dir=tmp_path / "log", engage_now=True, set_mode=True,
+                              duration_s=15.0, stream_check_s=0.5)
+        res = asyncio.run(Session(opts).run())
+    finally:
+        stop.set()
+        th.join(5)
+        veh.stop()
+    assert res.preflight["watch_streams"] == {"ATTITUDE_TARGET": True}
+    assert res.end_reason == EndReason.FOREIGN_CONTROL.value, res.detail
+    assert "another party sends attitude targets" in res.detail and "thrust 0.9000" in res.detail

@@ -359,9 +359,20 @@ def test_link_lost(stub, tmp_path, monkeypatch):
     assert res.releases_sent >= 1  # sent, though nobody listens
 
 
+def _fault_after_1s(fault):
+    """A tick_hook raising ``fault`` once the session has flown 1 s."""
+    from sitl_ctl.runtime.pipeline import TickError
+
+    def hook(sess, res):
+        if res.row["t_s"] - sess.pipeline.t_engage_s >= 1.0:
+            raise TickError("injected NaN (test)") if fault == "nan" else RuntimeError("injected exception (test)")
+
+    return hook
+
+
 @pytest.mark.parametrize("fault, reason", [("nan", "nan"), ("exception", "exception")])
 def test_fault_in_tick(stub, tmp_path, monkeypatch, fault, reason):
-    s = _session(stub, tmp_path, duration_s=30.0, inject_fault=fault)
+    s = _session(stub, tmp_path, duration_s=30.0, tick_hook=_fault_after_1s(fault))
     res = _run(s, monkeypatch)
     assert res.end_reason == reason
     _check_logs(res, stub)

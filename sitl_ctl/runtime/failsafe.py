@@ -1,15 +1,209 @@
-"""Failsafe watchers that read what the vehicle reports back, apart from the session's state
-machine: each takes the messages it needs and says, in words, why control must be released.
+"""Failsafe watchers, apart from the session's state machine: each takes what it needs
+(ages on the failsafe clock, the tick's result, the vehicle's reports) and says, in words,
+why control must be released.
 
-``ForeignOverrideWatch``: one controller per vehicle. While we override RC channels, the
-vehicle's RC_CHANNELS report shows the override it applies; ArduPilot takes the newest
-RC_CHANNELS_OVERRIDE from any sender with the GCS system id, so a second companion, a GCS
-joystick or a forged message on the same channels shows there as values we never sent.
+``Failsafes``: the limits the control loop checks on every tick -- the vehicle's heartbeat
+lost for ``heartbeat_timeout_s`` past its next 1 Hz beat, a needed stream older than its
+stale limit, our own loop stalled longer than ``stale_s``, the estimate's GPS fix too old,
+the horizontal tracking error above ``max_error_m``.
+
+``LoopWatchdog``: a daemon thread outside the event loop. The loop pets it from a timer
+callback; if the loop itself stops running (a callback that blocks, a hung system call)
+for longer than the limit, the thread sends the release on its own (``release_messages``)
+and keeps repeating it while the loop stays stuck; the session ends as soon as it runs again.
+
+One controller per vehicle (the foreign-control watches): the vehicle reports back what it
+applies, so a second companion, a GCS joystick or forged messages on the same channels or
+setpoints show there as values we never sent.
+
+``ForeignOverrideWatch``: while we override RC channels, the vehicle's RC_CHANNELS report
+shows the override it applies; ArduPilot takes the newest RC_CHANNELS_OVERRIDE from any
+sender with the GCS system id.
+
+``ForeignTargetWatch``: while we send SET_ATTITUDE_TARGET (``rates``), ArduCopter's
+ATTITUDE_TARGET reports the collective thrust its attitude controller was given
+(``get_throttle_in``, the SET_ATTITUDE_TARGET thrust as received in GUIDED_NOGPS); a second
+sender's thrust shows there as a value none of ours held.
 """
 from __future__ import annotations
 
+import math
+import threading
+import time
 from collections import deque
-from typing import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Mapping, Sequence
+
+from sitl_ctl.runtime.ending import EndReason
+
+HEARTBEAT_PERIOD_S = 1.0  # autopilots send HEARTBEAT at 1 Hz
+N_RC_REPORTED = 18  # RC_CHANNELS carries chan1_raw .. chan18_raw
+
+Trip = tuple[EndReason, str]  # why a session must end, in words
+
+
+def vehicle_time_s(msg) -> float | None:
+    """The vehicle's clock in a message that carries it (time_boot_ms), in s: the failsafe
+    clock in lockstep."""
+    t = getattr(msg, "time_boot_ms", None)
+    if t is not None:
+        return float(t) * 1e-3
+    return None
+
+
+def rc_report_us(msg) -> tuple[int, ...]:
+    """RC_CHANNELS as the vehicle applies them, channel 1 first, all 18 raw fields (an unused
+    channel reads UINT16_MAX)."""
+    return tuple(int(getattr(msg, f"chan{i}_raw")) for i in range(1, N_RC_REPORTED + 1))
+
+
+def override_values_us(msg) -> list[int]:
+    """RC_CHANNELS_OVERRIDE channels 1..8 as we sent them."""
+    return [int(getattr(msg, f"chan{i}_raw")) for i in range(1, 9)]
+
+
+@dataclass
+class FailsafeLimits:
+    stale_s: float = 0.2
+    heartbeat_timeout_s: float = 1.0
+    max_error_m: float = 5.0
+    gps_stale_s: float = 1.0
+    stale_limit: dict[str, float] = field(default_factory=dict)  # per stream, where not stale_s
+
+
+class Failsafes:
+    """The checks of the control loop, in the order it makes them; each returns a Trip or None."""
+
+    def __init__(self, limits: FailsafeLimits, checked: Sequence[str]) -> None:
+        self.limits = limits
+        self.checked = tuple(checked)
+
+    def loop_stalled(self, gap_s: float) -> Trip | None:
+        """Our own process stalled (SIGSTOP, swap, a blocking call) between two wakes: what it
+        drains now looks fresh, but the commands it left in place meanwhile were stale."""
+        if gap_s > self.limits.stale_s:
+            return EndReason.STALLED, f"our loop stalled for {gap_s:.3f} s (> {self.limits.stale_s:g} s)"
+        return None
+
+    def link(self, heartbeat_age_s: float, age: Callable[[str], float], clock: str = "") -> Trip | None:
+        """Heartbeat and streams, before the tick. Lost = nothing for ``heartbeat_timeout_s``
+        past the due time of the next 1 Hz beat. ``clock``: where the ages were read (detail)."""
+        lim = self.limits
+        if heartbeat_age_s > lim.heartbeat_timeout_s + HEARTBEAT_PERIOD_S:
+            return EndReason.HEARTBEAT_LOST, f"no vehicle heartbeat for {heartbeat_age_s:.2f} s{clock}"
+        stale = [(n, a) for n in self.checked if (a := age(n)) > lim.stale_limit.get(n, lim.stale_s)]
+        if stale:
+            return EndReason.STALE_STREAM, ", ".join(f"{n} {a:.3f} s old" for n, a in stale)
+        return None
+
+    def result(self, horizontal_error_m: float, gps_age_s: float = 0.0) -> Trip | None:
+        """After the tick: the estimate's GPS fix (ecf) and the tracking error."""
+        lim = self.limits
+        if gps_age_s > lim.gps_stale_s:
+            return EndReason.STALE_STREAM, f"GPS fix in the estimate {gps_age_s:.3f} s old"
+        if horizontal_error_m > lim.max_error_m:
+            return EndReason.TRACKING_ERROR, f"horizontal error {horizontal_error_m:.2f} m > {lim.max_error_m:g} m"
+        return None
+
+
+# ---------------------------------------------------------------------------------------
+# The watchdog outside the event loop
+# ---------------------------------------------------------------------------------------
+
+
+def release_messages(target_system: int, target_component: int, output: str, autopilot: str,
+                     driven_channels: Sequence[int]) -> list:
+    """What the watchdog sends to hand the vehicle back without the event loop: the RC
+    release of the channels we drove (rates on ArduPilot: the sticks, 1, 2 and 4), and for
+    ``rates`` the mode the session's own release would ask for -- ALT_HOLD on ArduCopter,
+    LOITER on PX4 -- as one fire-and-forget MAV_CMD_DO_SET_MODE."""
+    from sitl_ctl.link.ardupilot import COPTER_MODE_NUMBERS
+    from sitl_ctl.link.connection import mavlink
+    from sitl_ctl.link.encode import rc_release
+
+    out = []
+    if autopilot != "px4":
+        out.append(rc_release(target_system, target_component, tuple(driven_channels) or (1, 2, 4)))
+    if output == "rates":
+        if autopilot == "px4":
+            from sitl_ctl.link.px4 import LOITER_MODE, split_mode
+
+            main, sub = split_mode(LOITER_MODE)
+        else:
+            main, sub = COPTER_MODE_NUMBERS["ALT_HOLD"], 0
+        out.append(mavlink.MAVLink_command_long_message(
+            target_system, target_component, mavlink.MAV_CMD_DO_SET_MODE, 0,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0))
+    return out
+
+
+class LoopWatchdog:
+    """Release control from a daemon thread when the event loop stops running.
+
+    ``start(loop)`` schedules a pet on ``loop`` every ``period_s`` (``call_later``) and starts
+    the thread, which checks every ``period_s`` how long ago the loop last ran. Past
+    ``limit_s`` it calls ``release()`` (which sends; it must not wait for the loop) and repeats
+    it every ``repeat_s`` while the loop stays stuck. ``fired`` says it happened, ``stuck_s``
+    for how long the loop was stuck when it did. ``stop()`` ends both."""
+
+    def __init__(self, limit_s: float, release: Callable[[], None], period_s: float | None = None,
+                 repeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
+        self.limit_s = float(limit_s)
+        self.period_s = float(period_s) if period_s is not None else min(0.05, self.limit_s / 4.0)
+        self.repeat_s = float(repeat_s)
+        self._release = release
+        self._clock = clock
+        self._last_pet = clock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._handle = None
+        self._loop = None
+        self.fired = False
+        self.stuck_s = math.nan
+        self.releases = 0
+        self.errors: list[str] = []
+
+    def _pet(self) -> None:
+        self._last_pet = self._clock()
+        if not self._stop.is_set():
+            self._handle = self._loop.call_later(self.period_s, self._pet)
+
+    def start(self, loop) -> "LoopWatchdog":
+        self._loop = loop
+        self._last_pet = self._clock()
+        self._handle = loop.call_later(self.period_s, self._pet)
+        self._thread = threading.Thread(target=self._run, name="sitl-ctl-watchdog", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        next_release = -math.inf
+        while not self._stop.wait(self.period_s):
+            now = self._clock()
+            stuck = now - self._last_pet
+            if stuck <= self.limit_s or now < next_release:
+                continue
+            if not self.fired:
+                self.fired = True
+                self.stuck_s = stuck
+            next_release = now + self.repeat_s
+            try:
+                self._release()
+                self.releases += 1
+            except Exception as exc:  # a dead link: nothing more this thread can do
+                self.errors.append(f"{type(exc).__name__}: {exc}")
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._handle is not None:
+            self._handle.cancel()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(1.0)
+
+
+# ---------------------------------------------------------------------------------------
+# One controller per vehicle
+# ---------------------------------------------------------------------------------------
 
 # A channel value in an override: 800..2200 us drives it; 0 / 65535 (and 65534 on 9-18)
 # release or ignore it.
@@ -49,6 +243,15 @@ class ForeignOverrideWatch:
         return any(len(s) >= ch and s[ch - 1] in _DRIVEN and abs(s[ch - 1] - value) <= self.tol_us
                    for s in self._sent)
 
+    def sent_message(self, msg) -> None:
+        """Every command we send; RC_CHANNELS_OVERRIDE is watched."""
+        if msg.get_type() == "RC_CHANNELS_OVERRIDE":
+            self.sent(override_values_us(msg))
+
+    def seen_message(self, msg) -> str | None:
+        """Every message from the vehicle; RC_CHANNELS is checked."""
+        return self.seen(rc_report_us(msg)) if msg.get_type() == "RC_CHANNELS" else None
+
     def seen(self, rc_us: Sequence[int]) -> str | None:
         """One RC_CHANNELS report (channel 1 first); the reason to release, or None."""
         if not self._sent:
@@ -66,3 +269,68 @@ class ForeignOverrideWatch:
         mine = sorted({s[ch - 1] for s in self._sent if len(s) >= ch and s[ch - 1] in _DRIVEN})
         return (f"another party overrides RC{ch}: the vehicle applies {v} us, our last commands held "
                 f"{mine[0]}-{mine[-1]} us (a second controller, a GCS joystick or forged messages)")
+
+
+class ForeignTargetWatch:
+    """Watch the thrust the vehicle reports in ATTITUDE_TARGET for values we did not send.
+
+    The same rules as ``ForeignOverrideWatch``, on one value: armed once a report shows one
+    of our thrusts (or after ``grace_reports`` reports: a sender already there before us);
+    then ``strikes`` of the last ``reports`` reports with a thrust none of our last
+    ``window`` SET_ATTITUDE_TARGETs held (within ``tol``: the float32 on the wire) mean
+    another party is sending setpoints. Our messages with the thrust ignored are not ours
+    to compare (the vehicle then flies its own)."""
+
+    def __init__(self, window: int = 25, strikes: int = 3, reports: int = 5, grace_reports: int = 10,
+                 tol: float = 1e-4) -> None:
+        self.tol = float(tol)
+        self.strikes = int(strikes)
+        self._sent: deque[float] = deque(maxlen=int(window))
+        self._armed = False
+        self._grace = int(grace_reports)
+        self._recent: deque[bool] = deque(maxlen=int(reports))
+
+    def sent_message(self, msg) -> None:
+        if msg.get_type() == "SET_ATTITUDE_TARGET" and not msg.type_mask & _THROTTLE_IGNORE:
+            self._sent.append(float(msg.thrust))
+
+    def _ours(self, thrust: float) -> bool:
+        return any(abs(s - thrust) <= self.tol for s in self._sent)
+
+    def seen_message(self, msg) -> str | None:
+        if msg.get_type() != "ATTITUDE_TARGET" or not self._sent:
+            return None
+        thrust = float(msg.thrust)
+        foreign = not (math.isfinite(thrust) and self._ours(thrust))
+        if not self._armed:
+            self._grace -= 1
+            self._armed = not foreign or self._grace <= 0
+            return None
+        self._recent.append(foreign)
+        if not foreign or sum(self._recent) < self.strikes:
+            return None
+        return (f"another party sends attitude targets: the vehicle flies thrust {thrust:.4f}, our last commands "
+                f"held {min(self._sent):.4f}-{max(self._sent):.4f} (a second controller or forged messages)")
+
+
+_THROTTLE_IGNORE = 64  # ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE (common.xml)
+
+
+def same_identity(msg, system_id: int, component_id: int) -> str | None:
+    """A HEARTBEAT from another process with our own system and component id: two
+    controllers with one identity on the vehicle's network (seen through a router or a
+    shared radio). None for anything else."""
+    if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == system_id and msg.get_srcComponent() == component_id:
+        return (f"another party sends HEARTBEAT as system {system_id} component {component_id}, our own identity "
+                "(a second controller on the same vehicle)")
+    return None
+
+
+def foreign_control_watch(output: str, autopilot: str):
+    """The watch for a second party on what ``output`` sends, or None where the vehicle
+    reports nothing to compare (motors; PX4, whose ATTITUDE_TARGET is its own setpoint)."""
+    if output == "angles":
+        return ForeignOverrideWatch()
+    if output == "rates" and autopilot == "ardupilot":
+        return ForeignTargetWatch()
+    return None

@@ -22,10 +22,17 @@ setpoint and switching to OFFBOARD (checked on the ACK and the heartbeat); the v
 OFFBOARD ends the session; RELEASE asks for LOITER (POSCTL) until the heartbeat shows it.
 RC_CHANNELS is needed only for an engage switch, the stick set-point or a pilot throttle.
 
-Disengage on: the switch going low, Ctrl-C (SIGINT) / SIGTERM, the vehicle's heartbeat lost
-for 1 s, a needed stream older than ``stale_s`` (0.2 s), a NaN or an exception in the tick,
-the horizontal tracking error above ``max_error_m``, or the duration reached. ArduPilot's
+Disengage on: the switch going low, a signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT), the
+vehicle's heartbeat lost for 1 s, a needed stream older than ``stale_s`` (0.2 s), our loop
+stalled longer than that, a NaN or an exception in the tick, the horizontal tracking error
+above ``max_error_m``, another party driving what we send, or the duration reached. If the
+event loop itself stops running, a watchdog thread sends the release without it. ArduPilot's
 own override timeout (RC_OVERRIDE_TIME, default 3 s) is only the second line of defence.
+
+Where things live: this module is the state machine (the phases, engage, disengage,
+release, the logs); what each autopilot must say before it is flown is
+``sitl_ctl.link.preflight``; the failsafe checks, the watchdog and the foreign-control
+watches are ``sitl_ctl.runtime.failsafe``; end reasons and exit codes ``runtime.ending``.
 
 Time: the failsafe clocks run on the link's receive clock (monotonic) in real time, and on
 the vehicle's clock (from the messages) in lockstep, so a loaded machine cannot trip a
@@ -49,50 +56,22 @@ from typing import Any, Callable
 
 import numpy as np
 
+from sitl_ctl.link import preflight as pf
+from sitl_ctl.link.encode import rc_release, timesync_request
+from sitl_ctl.link.preflight import PreflightError, needed_streams, needs_rc, stale_checked  # noqa: F401
 from sitl_ctl.runlog import RunLog
+from sitl_ctl.runtime import failsafe as fs
+from sitl_ctl.runtime.ending import (EXIT_CODES, EXIT_FAILSAFE, EXIT_INTERRUPTED, EXIT_NOT_STARTED,  # noqa: F401
+                                     EXIT_OK, EndReason)
+from sitl_ctl.runtime.failsafe import HEARTBEAT_PERIOD_S  # noqa: F401
 from sitl_ctl.runtime.loop import LockstepTicker, WallClockTicker, realtime_priority
-from sitl_ctl.link.encode import rc_release
 from sitl_ctl.runtime.outputs import OutputError, OutputMode, check_rates_allowed
 from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, TickError
 
+__all__ = ["Session", "SessionOptions", "SessionResult", "Phase", "EndReason", "PreflightError", "EXIT_CODES",
+           "EXIT_OK", "EXIT_NOT_STARTED", "EXIT_FAILSAFE", "EXIT_INTERRUPTED", "claim_log_dir", "LOG_FILES",
+           "altitude_summary", "needed_streams", "needs_rc", "stale_checked"]
 
-HEARTBEAT_PERIOD_S = 1.0  # autopilots send HEARTBEAT at 1 Hz
-
-
-class EndReason(str, Enum):
-    DURATION = "duration"
-    SWITCH = "switch"
-    SIGINT = "sigint"
-    SIGTERM = "sigterm"
-    SIGHUP = "sighup"  # the terminal or SSH session closed
-    FOREIGN_CONTROL = "foreign_control"  # another party drives the channels we override
-    STALLED = "stalled"  # our own loop did not run for longer than the stale limit
-    SIGQUIT = "sigquit"
-    HEARTBEAT_LOST = "heartbeat_lost"
-    STALE_STREAM = "stale_stream"
-    NAN = "nan"
-    EXCEPTION = "exception"
-    TRACKING_ERROR = "tracking_error"
-    PREFLIGHT_FAILED = "preflight_failed"
-    LINK_LOST = "link_lost"
-    NOT_ENGAGED = "not_engaged"
-
-
-# Exit status of `sitl-ctl fly` by how the session ended: the same event, the same code, on
-# every time base. 2 is click's own for bad command-line input (nothing started).
-EXIT_OK = 0          # ended as asked: the duration flown, or the pilot took over with the switch
-EXIT_NOT_STARTED = 3  # preflight refused, no vehicle, never engaged
-EXIT_FAILSAFE = 4     # a failsafe released control: link, heartbeat, stale data, tracking, NaN, exception
-EXIT_INTERRUPTED = 5  # a signal: Ctrl-C, SIGTERM, SIGHUP, SIGQUIT
-EXIT_CODES: dict[EndReason, int] = {
-    EndReason.DURATION: EXIT_OK, EndReason.SWITCH: EXIT_OK,
-    EndReason.PREFLIGHT_FAILED: EXIT_NOT_STARTED, EndReason.NOT_ENGAGED: EXIT_NOT_STARTED,
-    EndReason.HEARTBEAT_LOST: EXIT_FAILSAFE, EndReason.STALE_STREAM: EXIT_FAILSAFE, EndReason.NAN: EXIT_FAILSAFE,
-    EndReason.EXCEPTION: EXIT_FAILSAFE, EndReason.TRACKING_ERROR: EXIT_FAILSAFE, EndReason.LINK_LOST: EXIT_FAILSAFE,
-    EndReason.STALLED: EXIT_FAILSAFE, EndReason.FOREIGN_CONTROL: EXIT_FAILSAFE,
-    EndReason.SIGINT: EXIT_INTERRUPTED, EndReason.SIGTERM: EXIT_INTERRUPTED, EndReason.SIGHUP: EXIT_INTERRUPTED,
-    EndReason.SIGQUIT: EXIT_INTERRUPTED,
-}
 
 # What a session writes into its log directory; a directory holding any of them is a flight.
 LOG_FILES = ("flight.tlog", "controller.npz", "controller.npz.partial", "session.json")
@@ -125,10 +104,6 @@ class Phase(str, Enum):
     DONE = "done"
 
 
-class PreflightError(RuntimeError):
-    pass
-
-
 @contextlib.contextmanager
 def _speak_if_slow(notice: Callable[[str], None], text: str, after_s: float = 0.5):
     """Say ``text`` (and how long it took) only if the block takes longer than ``after_s``:
@@ -143,12 +118,6 @@ def _speak_if_slow(notice: Callable[[str], None], text: str, after_s: float = 0.
         timer.cancel()
         if time.monotonic() - t0 > after_s:
             notice(f"  done in {time.monotonic() - t0:.1f} s")
-
-
-# ArduCopter custom_mode numbers the output modes may fly in.
-_ARDUCOPTER_MODES = {OutputMode.ANGLES: {0: "STABILIZE", 2: "ALT_HOLD"}, OutputMode.RATES: {20: "GUIDED_NOGPS"},
-                     OutputMode.MOTORS: None}
-_PREFERRED_MODE = {OutputMode.ANGLES: 2, OutputMode.RATES: 20, OutputMode.MOTORS: 0}
 
 
 @dataclass
@@ -181,7 +150,12 @@ class SessionOptions:
     notice: Callable[[str], None] | None = None  # one line per wait: what it waits for, alive, why it gave up
     notice_every_s: float = 10.0  # a long wait says it is alive this often (wall time)
     realtime: bool = False  # SCHED_FIFO for the control phase (loop.realtime_priority)
-    inject_fault: str | None = None  # tests only: "nan" | "exception" at 1 s after engage
+    # A hook into the control loop, for tests and diagnostics: called as ``tick_hook(session,
+    # result)`` after each tick's computation, before its command goes out. What it raises is a
+    # fault in the tick (TickError: ``nan``, anything else: ``exception``); what it blocks blocks
+    # the event loop (the watchdog then releases from its own thread).
+    tick_hook: Callable[["Session", Any], None] | None = None
+    watchdog: bool = True  # release from a thread if the event loop stops running (failsafe.LoopWatchdog)
     # ArduCopter, from the ground: arm in GUIDED and take off to this height (m above home)
     # before switching to the output's mode (link/ardupilot_flight.py); needs set_mode
     takeoff_m: float | None = None
@@ -218,42 +192,6 @@ class SessionResult:
         return d
 
 
-def needs_rc(cfg: PipelineConfig, engage_now: bool) -> bool:
-    """Whether the session needs the pilot's RC_CHANNELS: the engage switch, the stick
-    set-point, or a pilot throttle (altitude pilot/hold). ``--altitude auto`` engaged at
-    once needs none -- what an RC-less PX4 can fly."""
-    return not (engage_now and cfg.altitude == "auto" and cfg.trajectory not in ("sticks", "pilot"))
-
-
-def needed_streams(cfg: PipelineConfig, max_hz: float = math.inf, rc: bool = True,
-                   pilot: str = "RC_CHANNELS") -> dict[str, float]:
-    """Message -> requested rate (Hz). ATTITUDE_QUATERNION and SCALED_IMU belong to no
-    ArduPilot SRn stream group, so SET_MESSAGE_INTERVAL is the only way to get them.
-    ``pilot``: the message carrying the pilot's sticks (PX4: MANUAL_CONTROL, its own
-    manual input from RC or joystick)."""
-    r = min(cfg.rate_hz, max_hz)
-    s = {"ATTITUDE_QUATERNION": r, "LOCAL_POSITION_NED": min(r, 50.0), "RC_CHANNELS": min(r, 20.0),
-         "GPS_RAW_INT": 5.0}
-    if cfg.output != OutputMode.ANGLES.value:
-        s["RC_CHANNELS"] = min(r, 50.0)  # the pilot's throttle goes into every command
-    if not rc:
-        del s["RC_CHANNELS"]
-    elif pilot != "RC_CHANNELS":  # PX4 passes its pilot input on as it comes: a GCS joystick's 20 Hz
-        s[pilot] = min(s.pop("RC_CHANNELS"), 20.0)
-    if cfg.estimator == "ecf":
-        s["SCALED_IMU"] = r
-    return s
-
-
-# Streams whose staleness ends a session (GPS_RAW_INT is checked in preflight only).
-def stale_checked(cfg: PipelineConfig, rc: bool = True, pilot: str = "RC_CHANNELS") -> tuple[str, ...]:
-    # ecf: the filter's inputs (the GPS fix's age is checked on the estimate, ``gps_stale_s``)
-    s = ["SCALED_IMU"] if cfg.estimator == "ecf" else ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"]
-    if cfg.output != OutputMode.ANGLES.value and rc:
-        s.append(pilot)
-    return tuple(s)
-
-
 def altitude_summary(arrays) -> dict:
     """Altitude error RMSE and max (m): against our altitude target (``alt.target_m``, hold
     and auto), else against the altitude at engage (pilot: how far the pilot's altitude moved)."""
@@ -263,25 +201,6 @@ def altitude_summary(arrays) -> dict:
     if not len(e):
         return {"rmse_altitude_m": None, "max_altitude_error_m": None}
     return {"rmse_altitude_m": float(np.sqrt(np.mean(e ** 2))), "max_altitude_error_m": float(np.abs(e).max())}
-
-
-def _px4_no_pilot(cfg: PipelineConfig, engage_now: bool) -> str:
-    need = []
-    if not engage_now:
-        need.append("the engage switch")
-    if cfg.altitude in ("pilot", "hold"):
-        need.append(f"the pilot's throttle (--altitude {cfg.altitude})")
-    if cfg.trajectory in ("sticks", "pilot"):
-        need.append("the pilot's sticks (--trajectory sticks)")
-    return ("this PX4 has no pilot input (no MANUAL_CONTROL stream: no RC and no GCS joystick), so nothing "
-            f"gives {' and '.join(need) or 'the session'}: fly --output rates --altitude auto --engage-now")
-
-
-def _msg_vehicle_time(msg) -> float | None:
-    t = getattr(msg, "time_boot_ms", None)
-    if t is not None:
-        return float(t) * 1e-3
-    return None
 
 
 class Session:
@@ -324,6 +243,10 @@ class Session:
         self.signals = 0  # signals received (a second one ends a landing wait)
         self.landing: dict[str, Any] = {}
         self._stale_limit: dict[str, float] = {}  # per-stream staleness limits other than stale_s
+        # Sends and reads of the link are made under this lock, so that the watchdog thread
+        # never writes into the middle of one of ours.
+        self._tx_lock = threading.Lock()
+        self._watchdog: fs.LoopWatchdog | None = None
 
     # -- plumbing ---------------------------------------------------------------------
     def _open_link(self):
@@ -343,7 +266,13 @@ class Session:
         """Drain the link and feed every message, in order, to the pipeline and monitors."""
         if self.link is None or self.link.closed:
             return
-        for t_rx, msg in self.link.recv_nonblocking():
+        with self._tx_lock:
+            received = self.link.recv_nonblocking()
+        for t_rx, msg in received:
+            if self.end_reason is None:
+                why = fs.same_identity(msg, self.link.source_system, self.link.source_component)
+                if why is not None:
+                    self.stop(EndReason.FOREIGN_CONTROL, why)
             tsys = self.link.target_system
             if not tsys or msg.get_srcSystem() != tsys:
                 continue  # not (yet) our vehicle
@@ -357,7 +286,7 @@ class Session:
             self.counts[mtype] = self.counts.get(mtype, 0) + 1
             self.last_rx[mtype] = t_rx
             self.newest_rx_s = t_rx
-            vt = _msg_vehicle_time(msg)
+            vt = fs.vehicle_time_s(msg)
             if vt is not None:
                 self.last_vt[mtype] = vt
                 if vt > self.t_vehicle_s:
@@ -365,22 +294,19 @@ class Session:
                         self.hb_vt = vt  # heartbeats seen before the vehicle clock was
                     self.t_vehicle_s = vt
             if self._stream_times is not None and mtype in self._stream_times:
-                if not self.lockstep:
-                    self._stream_times[mtype].append(t_rx)
-                elif vt is not None:
-                    self._stream_times[mtype].append(vt)
-                elif mtype == "GPS_RAW_INT":
-                    self._stream_times[mtype].append(msg.time_usec * 1e-6)
+                ts = pf.stream_time(msg, self.lockstep, t_rx)
+                if ts is not None:
+                    self._stream_times[mtype].append(ts)
             if mtype == "HEARTBEAT":
                 self.hb_vt = self.t_vehicle_s
             elif mtype == "RC_CHANNELS":
-                self.rc = tuple(int(getattr(msg, f"chan{i}_raw")) for i in range(1, 19))
-                if self._override_watch is not None and self.end_reason is None:
-                    why = self._override_watch.seen(self.rc)
-                    if why is not None:
-                        self.stop(EndReason.FOREIGN_CONTROL, why)
+                self.rc = fs.rc_report_us(msg)
             elif mtype == "GPS_RAW_INT":
-                self._gps_fix = int(msg.fix_type)
+                self._gps_fix = pf.gps_fix_type(msg)
+            if self._foreign is not None and self.end_reason is None:
+                why = self._foreign.seen_message(msg)
+                if why is not None:
+                    self.stop(EndReason.FOREIGN_CONTROL, why)
             self._latest[mtype] = (t_rx, msg)
             if self.pipeline is not None:
                 self.pipeline.on_message(t_rx, msg)
@@ -392,7 +318,8 @@ class Session:
             self.ticker.notify()
 
     def _send(self, msg, t_wall_s: float | None = None) -> None:
-        self.link.send(msg, t_wall_s)
+        with self._tx_lock:
+            self.link.send(msg, t_wall_s)
 
     def _notice(self, text: str) -> None:
         if self.opts.notice is not None:
@@ -432,10 +359,8 @@ class Session:
         """Lockstep: send one tick message (``msg``, or TIMESYNC tc1 = 0) and wait until the
         batch of the period it starts has arrived (a newer vehicle time). Exactly one tick
         message per batch, so the number of steps never depends on wall-clock timing."""
-        from sitl_ctl.link.connection import mavlink
-
         vt0 = self.t_vehicle_s
-        self._send(msg if msg is not None else mavlink.MAVLink_timesync_message(0, 0))
+        self._send(msg if msg is not None else timesync_request(0))
         return await self._await_vehicle_time(vt0)
 
     async def _await_vehicle_time(self, vt0: float) -> bool:
@@ -485,76 +410,18 @@ class Session:
         return False
 
     async def _preflight(self) -> None:
+        """PREFLIGHT: the autopilot's own policy (link/preflight.py), the flight mode, the
+        streams requested and measured, the GPS fix; the vehicle's parameters into the pipeline."""
         link = self.link
         info = link.vehicle
         self.preflight["vehicle"] = info.describe()
         if info.type_name not in ("QUADROTOR",):
             raise PreflightError(f"vehicle is a {info.type_name}, this controller flies a quadrotor")
-        params: dict[str, float] = {}
         if info.is_ardupilot:
-            from sitl_ctl.link.params import ParamClient
-
-            pc = ParamClient(link)
-            names = ["ANGLE_MAX", "RC_OVERRIDE_TIME", "GUID_OPTIONS", "SCHED_LOOP_RATE", "PILOT_Y_RATE",
-                     "PILOT_Y_EXPO", "RCMAP_ROLL", "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW",
-                     "MOT_THST_HOVER",  # rates: stick -> thrust by ArduCopter's curve (outputs.py)
-                     "PILOT_SPEED_UP", "PILOT_SPEED_DN", "THR_DZ"]  # --altitude hold (control/altitude.py)
-            for n in names:
-                v = await pc.read_async(n, 0.3, 2)
-                if v is not None:
-                    params[n] = v
-            rmap = [int(params.get(f"RCMAP_{a}", d)) for a, d in (("ROLL", 1), ("PITCH", 2), ("THROTTLE", 3), ("YAW", 4))]
-            for ch in sorted(set(rmap)):
-                for s in ("MIN", "TRIM", "MAX", "DZ", "REVERSED"):
-                    v = await pc.read_async(f"RC{ch}_{s}", 0.3, 2)
-                    if v is not None:
-                        params[f"RC{ch}_{s}"] = v
-            if self.mode is OutputMode.MOTORS:
-                for i in range(1, 5):
-                    v = await pc.read_async(f"SERVO{i}_FUNCTION", 0.5, 2)
-                    if v is not None:
-                        params[f"SERVO{i}_FUNCTION"] = v
-                if self.opts.motors_handover:
-                    # Outputs 1..4 follow RC 9..12 from engage to release (set then, restored after).
-                    self._servo_restore = {f"SERVO{i}_FUNCTION": params.get(f"SERVO{i}_FUNCTION") for i in range(1, 5)}
-                    if any(v is None for v in self._servo_restore.values()):
-                        raise PreflightError("motors handover: could not read SERVO1..4_FUNCTION")
-                    for i in range(1, 5):
-                        params[f"SERVO{i}_FUNCTION"] = 58.0 + i  # RCIN9..12
-            sysid = await pc.read_first_async(("MAV_GCS_SYSID", "SYSID_MYGCS"), 0.5, 2)
-            if sysid is None:
-                raise PreflightError("could not read MAV_GCS_SYSID / SYSID_MYGCS: cannot tell whether the vehicle "
-                                     "accepts our RC overrides")
-            params[sysid[0]] = sysid[1]
-            if int(sysid[1]) != self.opts.sysid and self.mode is not OutputMode.RATES:
-                raise PreflightError(f"{sysid[0]} = {int(sysid[1])} but we send as system id {self.opts.sysid}: "
-                                     f"ArduPilot would ignore our overrides (use --sysid {int(sysid[1])})")
-            if "ANGLE_MAX" not in params:
-                raise PreflightError("could not read ANGLE_MAX: the angle scale of the sticks is unknown")
+            params, self._servo_restore = await pf.read_ardupilot(link, self.mode, self.opts.sysid,
+                                                                  self.opts.motors_handover)
         elif info.is_px4:
-            if self.mode is OutputMode.ANGLES:
-                # PX4 does fly ALTCTL from our MANUAL_CONTROL, but then counts that stream as its
-                # RC: when it stops (every release, or sitl-ctl dying) PX4 flies its RC-loss
-                # failsafe, even from LOITER (seen: RTL 6 s after the last MANUAL_CONTROL).
-                raise PreflightError("angles on PX4 would be MANUAL_CONTROL sticks in ALTCTL, which PX4 takes as "
-                                     "its RC: every release would end in its RC-loss failsafe (NAV_RCL_ACT, RTL by "
-                                     "default). Use --output rates --altitude auto (OFFBOARD)")
-            if self.mode is not OutputMode.RATES:
-                raise PreflightError("PX4 takes no RC_CHANNELS_OVERRIDE for flight: use --output rates (offboard)")
-            from sitl_ctl.link.params import ParamClient
-            from sitl_ctl.link.px4 import OFFBOARD_PARAMS, offboard_report
-
-            pc = ParamClient(link)
-            for n in OFFBOARD_PARAMS:
-                v = await pc.read_async(n, 0.5, 2)
-                if v is not None:
-                    params[n] = v
-            self.preflight["px4_offboard"] = offboard_report(params).text
-            loss_s = max(float(params.get("COM_OF_LOSS_T", 1.0)), 1e-3)
-            if self.cfg.rate_hz < max(2.0, 4.0 / loss_s):  # PX4's proof of life: > 2 Hz, and
-                raise PreflightError(  # four setpoints inside COM_OF_LOSS_T
-                    f"--rate {self.cfg.rate_hz:g} Hz is too slow for OFFBOARD (PX4 wants > 2 Hz and leaves after "
-                    f"COM_OF_LOSS_T = {loss_s:g} s without a setpoint)")
+            params, self.preflight["px4_offboard"] = await pf.read_px4(link, self.mode, self.cfg.rate_hz)
         else:
             raise PreflightError(f"unsupported autopilot {info.autopilot!r}")
         self.preflight["params"] = dict(params)
@@ -564,64 +431,45 @@ class Session:
             await self._takeoff(params)
             info = link.vehicle
         # flight mode
-        allowed = _ARDUCOPTER_MODES[self.mode] if info.is_ardupilot else None
+        allowed, why = pf.mode_refusal(info, self.mode)
         if allowed is not None and info.custom_mode not in allowed:
-            if self.opts.set_mode:
-                ack = await link.command_long_async(
-                    176, (1, _PREFERRED_MODE[self.mode]), 1.0, 3)  # MAV_CMD_DO_SET_MODE, custom mode enabled
-                # HEARTBEAT comes at 1 Hz: the new mode shows up to a second after the ACK
-                await self._pace(1.5, lambda: link.vehicle.custom_mode in allowed)
-                if link.vehicle.custom_mode not in allowed:
-                    raise PreflightError(f"vehicle refused mode {allowed[_PREFERRED_MODE[self.mode]]} (ack {ack})")
-            else:
-                raise PreflightError(f"vehicle is in {info.mode_name}; the {self.mode.value} output flies in "
-                                     f"{' or '.join(allowed.values())}")
+            if not self.opts.set_mode:
+                raise PreflightError(why)
+            ack, name = await pf.request_mode(link, self.mode)
+            await self._pace(1.5, lambda: link.vehicle.custom_mode in allowed)
+            if link.vehicle.custom_mode not in allowed:
+                raise PreflightError(f"vehicle refused mode {name} (ack {ack})")
         # streams
         max_hz = 0.8 * params.get("SCHED_LOOP_RATE", 400.0) if info.is_ardupilot else math.inf
-        self._rc = needs_rc(self.cfg, self.opts.engage_now)
-        self._pilot = "MANUAL_CONTROL" if info.is_px4 else "RC_CHANNELS"
+        self._rc = pf.needs_rc(self.cfg, self.opts.engage_now)
+        self._pilot = pf.pilot_message(info.is_px4)
         if info.is_px4 and not self.opts.engage_now:
             raise PreflightError("on PX4 engage with --engage-now: the engage switch is an RC channel, and PX4 "
                                  "passes on only its pilot's sticks (MANUAL_CONTROL)")
-        streams = needed_streams(self.cfg, max_hz, self._rc, self._pilot)
-        from sitl_ctl.link.connection import mavlink
-
-        for name, hz in streams.items():
-            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
-            ack = await link.set_message_interval_async(msg_id, hz, 1.0, 3)
-            if not getattr(ack, "accepted", True):
-                raise PreflightError(f"vehicle refused SET_MESSAGE_INTERVAL for {name} at {hz:g} Hz ({ack})")
+        streams = pf.needed_streams(self.cfg, max_hz, self._rc, self._pilot)
+        await pf.request_streams(link, streams)
+        optional = pf.watch_streams(self.cfg, info.is_ardupilot)
+        if optional:
+            accepted = await pf.request_optional_streams(link, optional)
+            self.preflight["watch_streams"] = {n: n in accepted for n in optional}
+            streams = {**streams, **accepted}
         self._streams_requested = True
-        # Rate of each stream over the check window: (n - 1) / (last - first) on the vehicle's
-        # clock in lockstep (GPS_RAW_INT: time_usec), on the receive clock in real time.
         self._stream_times = {n: [] for n in streams}
         await self._pace(self.opts.stream_check_s + 0.2)
         times, self._stream_times = self._stream_times, None
-        rates = {n: ((len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) > 1 and ts[-1] > ts[0] else 0.0)
-                 for n, ts in times.items()}
+        rates = pf.stream_rates(times)
         self.preflight["stream_hz"] = {n: round(v, 1) for n, v in rates.items()}
         self.preflight["stream_hz_requested"] = streams
-        # PX4 passes its pilot input on as it arrives (a joystick's rate): there it must flow
-        # (>= 5 Hz), and it is stale after PX4's own manual-control loss time, COM_RC_LOSS_T.
-        need = {n: (min(0.7 * hz, 5.0) if n == "MANUAL_CONTROL" else 0.7 * hz) for n, hz in streams.items()}
-        if "MANUAL_CONTROL" in streams:
-            self._stale_limit["MANUAL_CONTROL"] = max(self.opts.stale_s, params.get("COM_RC_LOSS_T", 0.5))
-        slow = [f"{n} {rates[n]:.1f} Hz < {need[n]:.1f}" for n in streams if rates[n] < need[n]]
-        if info.is_px4 and any(x.startswith("MANUAL_CONTROL") for x in slow):
-            raise PreflightError(_px4_no_pilot(self.cfg, self.opts.engage_now))
-        if slow:
-            raise PreflightError("streams below 70% of the requested rate: " + "; ".join(slow))
+        self._stale_limit.update(pf.stream_requirements(streams, rates, params, self.opts.stale_s, info.is_px4,
+                                                        self.cfg, self.opts.engage_now))
         if self.opts.require_gps:
-            fix = self._gps_fix  # newest GPS_RAW_INT fix_type
-            if fix is None or fix < 3:
-                raise PreflightError(f"no 3D GPS fix (fix_type {fix}); a position controller needs one")
-            self.preflight["gps_fix_type"] = fix
+            self.preflight["gps_fix_type"] = pf.check_gps(self._gps_fix)  # the newest GPS_RAW_INT's
         self.pipeline.set_vehicle_params(params, link.target_system, link.target_component,
                                          "px4" if info.is_px4 else "ardupilot")
         self.cfg = self.pipeline.config
 
     _gps_fix: int | None = None
-    _override_watch = None  # runtime.failsafe.ForeignOverrideWatch while we override RC (angles)
+    _foreign = None  # a foreign-control watch (runtime/failsafe.py) while we send commands
     _servo_restore: dict | None = None
     _rc = True
     _pilot = "RC_CHANNELS"  # the message with the pilot's sticks (PX4: MANUAL_CONTROL)
@@ -661,7 +509,7 @@ class Session:
                                                          ready_timeout_s=self.opts.ready_timeout_s, say=self._notice)
         except af.TakeoffError as exc:
             raise PreflightError(str(exc)) from None
-        if _PREFERRED_MODE[self.mode] != 2:
+        if pf.PREFERRED_MODE[self.mode] != pf.COPTER_MODE_NUMBERS["ALT_HOLD"]:
             return
         ch = int(params.get("RCMAP_THROTTLE", 3))
         thr_dz = await ParamClient(self.link).read_async("THR_DZ", 0.3, 2)
@@ -698,21 +546,8 @@ class Session:
         self.stop(reason, detail)
 
     async def _set_params(self, values: dict) -> None:
-        """PARAM_SET each and wait for the echo, without blocking the loop."""
-        from sitl_ctl.link.connection import mavlink
+        await pf.set_params(self.link, values, send=self._send)
 
-        tsys, tcomp = self.link.target_system, self.link.target_component or 1
-        for name, value in values.items():
-            for _ in range(3):
-                self._send(mavlink.MAVLink_param_set_message(tsys, tcomp, name.encode(), float(value),
-                                                             mavlink.MAV_PARAM_TYPE_INT16))
-                m = await self.link.wait_for_async(
-                    lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name
-                    and abs(m.param_value - float(value)) < 0.5, 0.5)
-                if m is not None:
-                    break
-            else:
-                raise PreflightError(f"vehicle did not accept {name} = {value:g}")
     _stream_times: dict | None = None
     _streams_requested = False
 
@@ -774,9 +609,10 @@ class Session:
                 if self.link.vehicle.is_px4 and not self.cfg.dry_run:
                     await self._enter_offboard()
                 if self._servo_restore:
-                    await self._set_params({k: 58.0 + int(k[5]) for k in self._servo_restore})
+                    await self._set_params(pf.motors_handover_functions(self._servo_restore))
                 with realtime_priority(self.opts.realtime) as rt:
                     self.preflight["realtime"] = rt.active if not rt.error else rt.error
+                    self._start_watchdog()
                     await self._control()
         except Exception as exc:  # anything unforeseen still releases and closes
             from sitl_ctl.link.connection import LinkError
@@ -790,9 +626,11 @@ class Session:
                 if self.link is not None and not self.link.closed and self.phase in (Phase.CONTROL, Phase.WAIT):
                     self.phase = Phase.RELEASE
                     await self._release()
+                self._stop_watchdog()
                 if self.opts.land and self.link is not None and not self.link.closed:
                     self.landing = await self._land()
             finally:
+                self._stop_watchdog()
                 if reader_fd is not None:
                     try:
                         loop.remove_reader(reader_fd)
@@ -838,18 +676,36 @@ class Session:
     def _on_readable(self) -> None:
         self._ingest()
 
-    async def _control(self) -> None:
-        from sitl_ctl.link.connection import mavlink
+    def _failsafes(self) -> fs.Failsafes:
+        o = self.opts
+        limits = fs.FailsafeLimits(o.stale_s, o.heartbeat_timeout_s, o.max_error_m, o.gps_stale_s, self._stale_limit)
+        return fs.Failsafes(limits, pf.stale_checked(self.cfg, self._rc, self._pilot))
 
+    def _disengage_reason(self) -> str | None:
+        """The state machine's own ends: PX4 out of OFFBOARD, the engage switch low."""
+        why = self._offboard.left_offboard() if self._offboard is not None else None
+        if why:
+            return why
+        if self.opts.engage_now is False or self.switch_high_at_engage:
+            if not self._switch_high():
+                return f"engage switch (channel {self.opts.engage_channel}) low"
+        return None
+
+    def _watchdog_tripped(self) -> bool:
+        """The watchdog released while the event loop was stuck: end here, send nothing more."""
+        w = self._watchdog
+        if w is None or not w.fired:
+            return False
+        self.stop(EndReason.STALLED, f"the event loop did not run for {w.stuck_s:.3f} s (> {w.limit_s:g} s): "
+                                     f"the watchdog thread released control ({w.releases} releases sent)")
+        return True
+
+    async def _control(self) -> None:
         opts, pipe, ticker = self.opts, self.pipeline, self.ticker
         self.switch_high_at_engage = self._switch_high()
-        if self.cfg.output == OutputMode.ANGLES.value and not self.cfg.dry_run:
-            from sitl_ctl.runtime.failsafe import ForeignOverrideWatch
-
-            self._override_watch = ForeignOverrideWatch()
-        checked = stale_checked(self.cfg, self._rc, self._pilot)
-        engaged_vt = self.t_vehicle_s
-        t_fault = None
+        if not self.cfg.dry_run:
+            self._foreign = fs.foreign_control_watch(self.cfg.output, self.link.vehicle.autopilot)
+        checks = self._failsafes()
         self._ingest()  # drain what piled up during the warm-up before the grid starts
         ticker.start()
         vt_sent = -math.inf  # lockstep: vehicle time when our last tick message went out
@@ -863,32 +719,22 @@ class Session:
             else:
                 prev_wake = ticker.wake_s
                 await ticker.wait()
-                # Our own process stalled (SIGSTOP, swap, a blocking call): what it drains now
-                # looks fresh but the commands it sent meanwhile were stale.
-                if ticker.wake_s - prev_wake > opts.stale_s:
-                    self.stop(EndReason.STALLED, f"our loop stalled for {ticker.wake_s - prev_wake:.3f} s "
-                                                 f"(> {opts.stale_s:g} s)")
+                trip = checks.loop_stalled(ticker.wake_s - prev_wake)
+                if trip:
+                    self.stop(*trip)
                     break
+            if self._watchdog_tripped():
+                break
             self._ingest()
-            # failsafes that do not need the tick
-            # Lost = nothing for heartbeat_timeout_s past the due time of the next 1 Hz beat.
-            hb = self._heartbeat_age()
-            if hb > opts.heartbeat_timeout_s + HEARTBEAT_PERIOD_S:
-                self.stop(EndReason.HEARTBEAT_LOST, f"no vehicle heartbeat for {hb:.2f} s "
-                                                    f"(t_v {self.t_vehicle_s:.3f}, last at {self.hb_vt:.3f})")
+            trip = checks.link(self._heartbeat_age(), self._age,
+                               f" (t_v {self.t_vehicle_s:.3f}, last at {self.hb_vt:.3f})")
+            if trip:
+                self.stop(*trip)
                 break
-            stale = [(n, self._age(n)) for n in checked if self._age(n) > self._stale_limit.get(n, opts.stale_s)]
-            if stale:
-                self.stop(EndReason.STALE_STREAM, ", ".join(f"{n} {a:.3f} s old" for n, a in stale))
-                break
-            why = self._offboard.left_offboard() if self._offboard is not None else None
+            why = self._disengage_reason()
             if why:
                 self.stop(EndReason.SWITCH, why)
                 break
-            if opts.engage_now is False or self.switch_high_at_engage:
-                if not self._switch_high():
-                    self.stop(EndReason.SWITCH, f"engage switch (channel {opts.engage_channel}) low")
-                    break
             # The tick time: wall-clock microseconds (the tlog's resolution), taken from the
             # monotonic wake time plus one offset fixed at start (no NTP steps inside a
             # session); the command is stamped in the tlog with exactly this value, so replay
@@ -897,11 +743,8 @@ class Session:
             t_tick = t_us / 1e6
             try:
                 res = pipe.tick(t_tick)
-                if opts.inject_fault and res.row["t_s"] - pipe.t_engage_s >= 1.0:
-                    t_fault = opts.inject_fault
-                    if t_fault == "nan":
-                        raise TickError("injected NaN (test)")
-                    raise RuntimeError("injected exception (test)")
+                if opts.tick_hook is not None:
+                    opts.tick_hook(self, res)
             except TickError as exc:
                 self.stop(EndReason.NAN, str(exc))
                 ticker.done()
@@ -910,13 +753,16 @@ class Session:
                 self.stop(EndReason.EXCEPTION, f"{type(exc).__name__}: {exc}")
                 ticker.done()
                 break
+            if self._watchdog_tripped():  # stuck inside the tick: this command is stale
+                ticker.done()
+                break
             if not self.cfg.dry_run:
                 for m in res.messages:
                     self._send(m, (t_us + 0.5) / 1e6)  # int(stamp * 1e6) == t_us in the tlog
-                    if self._override_watch is not None and m.get_type() == "RC_CHANNELS_OVERRIDE":
-                        self._override_watch.sent([getattr(m, f"chan{i}_raw") for i in range(1, 9)])
+                    if self._foreign is not None:
+                        self._foreign.sent_message(m)
             elif self.lockstep:
-                self._send(mavlink.MAVLink_timesync_message(0, 0))
+                self._send(timesync_request(0))
             t_sent = time.monotonic()
             latency = t_sent - self.newest_rx_s if math.isfinite(self.newest_rx_s) else math.nan
             ticker.done(latency)
@@ -931,13 +777,10 @@ class Session:
             if self.ticks % self._checkpoint_every == 0:
                 self.log.checkpoint(self.runlog_path)  # a killed session loses at most ~1 s of rows
             elapsed = row["t_s"] - pipe.t_engage_s
-            age_gps = res.state.ages_s.get("gps", 0.0) if self.cfg.estimator == "ecf" else 0.0
-            if age_gps > opts.gps_stale_s:
-                self.stop(EndReason.STALE_STREAM, f"GPS fix in the estimate {age_gps:.3f} s old")
-                break
-            if res.horizontal_error_m > opts.max_error_m:
-                self.stop(EndReason.TRACKING_ERROR, f"horizontal error {res.horizontal_error_m:.2f} m > "
-                                                    f"{opts.max_error_m:g} m")
+            trip = checks.result(res.horizontal_error_m,
+                                 res.state.ages_s.get("gps", 0.0) if self.cfg.estimator == "ecf" else 0.0)
+            if trip:
+                self.stop(*trip)
                 break
             if elapsed >= opts.duration_s - 1e-9:
                 self.stop(EndReason.DURATION, f"{opts.duration_s:g} s flown")
@@ -946,10 +789,40 @@ class Session:
                          f"tilt {math.degrees(math.acos(max(-1, min(1, 1 - 2 * (res.state.q[1]**2 + res.state.q[2]**2))))):4.1f} deg  "
                          f"ticks {self.ticks}  overruns {ticker.stats.overruns}")
 
+    # -- the watchdog -------------------------------------------------------------------
+    def _watchdog_limit_s(self) -> float:
+        """How long the event loop may stop before the watchdog releases: the stale limit in
+        real time; in lockstep the vehicle waits for our tick and flies nothing meanwhile, so
+        only a loop stuck as long as a silent lockstep link (``lockstep_timeout_s``) counts."""
+        return max(self.opts.stale_s, self.opts.lockstep_timeout_s) if self.lockstep else self.opts.stale_s
+
+    def _watchdog_release(self) -> None:
+        """From the watchdog thread: the output's release, sent without the event loop. Skipped
+        this round if the loop is stuck inside one of its own sends (the lock is held)."""
+        link = self.link
+        if link is None or link.closed or self.pipeline is None or self.ticks == 0:
+            return
+        if not self._tx_lock.acquire(timeout=0.05):
+            return
+        try:
+            for m in fs.release_messages(self.cfg.target_system, self.cfg.target_component, self.cfg.output,
+                                         link.vehicle.autopilot if link.vehicle is not None else "",
+                                         self.pipeline.driven_channels):
+                link.send(m)
+        finally:
+            self._tx_lock.release()
+
+    def _start_watchdog(self) -> None:
+        if self.opts.watchdog and not self.cfg.dry_run:
+            self._watchdog = fs.LoopWatchdog(self._watchdog_limit_s(), self._watchdog_release).start(
+                asyncio.get_running_loop())
+
+    def _stop_watchdog(self) -> None:
+        if self._watchdog is not None:
+            self._watchdog.stop()
+
     async def _release(self) -> None:
         """Release every override at once and keep releasing for ``release_s``."""
-        from sitl_ctl.link.connection import mavlink
-
         if self._offboard is not None:  # PX4: out of OFFBOARD into a holding mode, seen on the vehicle
             try:
                 said = await self._offboard.release()
@@ -1059,6 +932,11 @@ class Session:
                               "preflight": self.preflight, "tlog": str(self.tlog_path)})
         loop_summary = self.ticker.stats.summary() if self.ticker is not None else {}
         loop_summary["lockstep"] = self.lockstep
+        w = self._watchdog
+        if w is not None:
+            loop_summary["watchdog"] = {"limit_s": w.limit_s, "fired": w.fired, "releases": w.releases,
+                                        "stuck_s": None if not w.fired else round(w.stuck_s, 3),
+                                        "errors": w.errors}
         self.log.meta["loop"] = loop_summary
         try:
             if self.link is not None:

@@ -16,7 +16,8 @@ on loopback, and behaves like ArduCopter SITL wherever the runtime depends on it
   REQUEST_AUTOPILOT_CAPABILITIES answer once.
 - Streams: HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION, SCALED_IMU, RAW_IMU,
   HIGHRES_IMU, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, GPS_RAW_INT, RC_CHANNELS,
-  SERVO_OUTPUT_RAW, VFR_HUD, EXTENDED_SYS_STATE. Attitude and position are the truth (they
+  SERVO_OUTPUT_RAW, VFR_HUD, EXTENDED_SYS_STATE, ATTITUDE_TARGET (the guided thrust as
+  received, as ArduCopter's get_throttle_in). Attitude and position are the truth (they
   stand in for the EKF's estimate); IMU, magnetometer and GPS come from the sensor models.
 - The parameter protocol (PARAM_REQUEST_LIST/READ, PARAM_SET) for the parameters in
   ``default_params``; an unknown name gets no answer, as ArduPilot.
@@ -247,6 +248,7 @@ _STREAM_DEFAULT_HZ = {
     _M.MAVLINK_MSG_ID_SCALED_IMU: 0.0,
     _M.MAVLINK_MSG_ID_RAW_IMU: 0.0,
     _M.MAVLINK_MSG_ID_HIGHRES_IMU: 0.0,
+    _M.MAVLINK_MSG_ID_ATTITUDE_TARGET: 0.0,
     _M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.0,
     _M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 0.0,
     _M.MAVLINK_MSG_ID_HOME_POSITION: 0.0,
@@ -919,6 +921,17 @@ class VehicleSim:
             ch = [int(v) if v > 0 else 65535 for v in self.rc] + [65535, 65535]
             ch = [ch[i] if i < n else 65535 for i in range(18)]
             return C.MAVLink_rc_channels_message(tb, n, *ch, 255)
+        if mid == C.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            # GCS_MAVLINK_Copter::send_attitude_target: the attitude controller's target and the
+            # throttle it was given (get_throttle_in: in GUIDED_NOGPS with GUID_OPTIONS & 8 the
+            # SET_ATTITUDE_TARGET thrust as received), type_mask 0
+            g = self._guided
+            if g is not None and self.t - g[0] > float(self.param("GUID_TIMEOUT")):
+                g = None  # timed out: levelling on its own
+            rates = g[2] if g is not None else (0.0, 0.0, 0.0)
+            thr = (_clamp(g[3], 0.0, 1.0) if g is not None and g[4]
+                   else self.thrust_n / self.max_thrust_n if self.armed else 0.0)
+            return C.MAVLink_attitude_target_message(tb, 0, [float(v) for v in x[6:10]], *rates, thr)
         if mid == C.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             out = [int(round(p)) for p in self.pwm_out] + [0] * 4
             return C.MAVLink_servo_output_raw_message(int(self.t * 1e6) & 0xFFFFFFFF, 0, *out)
