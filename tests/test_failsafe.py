@@ -101,6 +101,7 @@ def _vehicle_with_overrides_that_never_time_out(**kw):
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_blocked_event_loop_is_released_by_the_watchdog(tmp_path):
     """A callback that blocks the event loop (time.sleep in the tick hook): the watchdog
     thread sends the release; the vehicle's RC_CHANNELS go back to the pilot's radio while
@@ -185,6 +186,7 @@ def test_a_heartbeat_with_our_identity_is_foreign():
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_second_sender_of_attitude_targets_ends_a_rates_session(tmp_path):
     """rates: another process sending SET_ATTITUDE_TARGET (thrust 0.9) to the same vehicle
     shows in its ATTITUDE_TARGET report; the session releases with the reason."""
