@@ -9,7 +9,7 @@ Each trial flies a lockstep session (two-step, hover, angles) on the embedded ve
     sigint, sigterm, sighup   the signal sent to this process
     link_loss   the vehicle's socket closed (the vehicle is gone)
     stale       the vehicle stops streaming LOCAL_POSITION_NED
-    tracking    a 2 m step with --max-error 0.02 m (the divergence/tracking-error failsafe)
+    tracking    a 5 m step at 1 s with --max-error 0.5 m (the divergence/tracking-error failsafe)
     exception   an exception raised in the tick (``SessionOptions.tick_hook``)
 
 A trial passes when (1) the session ends with that path's reason, (2) the first message we
@@ -50,9 +50,11 @@ def _options(veh, log_dir: Path, path: str):
     cfg = {"controller": "two-step", "trajectory": "hover", "time_base": "lockstep"}
     kw = {}
     if path == "tracking":
-        cfg.update(trajectory="step", trajectory_kw={"end_ned_m": [2.0, 0.0, -1.0], "duration_s": 1.0,
+        # a 5 m step at 1 s: the error passes 0.5 m only then (the vehicle is reused, and may
+        # still drift a little from the trial before)
+        cfg.update(trajectory="step", trajectory_kw={"end_ned_m": [5.0, 0.0, -1.0], "duration_s": 0.5,
                                                      "t_start_s": 1.0})
-        kw["max_error_m"] = 0.02
+        kw["max_error_m"] = 0.5
     if path == "exception":
         def hook(sess, res):
             if sess.ticks >= 100:

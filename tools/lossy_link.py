@@ -8,7 +8,7 @@ radio or a UDP bridge delivers them) on the wall clock (lockstep cannot run over
 link: a lost tick message stops simulated time). The proxy (``LossyProxy``, a thread) drops
 each datagram, in each direction independently, with probability ``loss`` and delivers the
 rest ``delay`` +- ``jitter`` later (uniform; order may change, as on a real radio link);
-its random numbers are seeded. Each flight: two-step, hover, angles output, engaged at once,
+its random numbers are seeded. Each flight: two-step, hover, angles output at ``--rate``, engaged at once,
 ``--duration`` s. Printed per loss rate: how the session ended, the ticks flown, the RMSE,
 the overruns, the datagrams the proxy dropped, and whether the vehicle's overrides were
 released at the end (seen in the vehicle itself, after the session returned).
@@ -86,7 +86,8 @@ class LossyProxy(threading.Thread):
         self.back.close()
 
 
-def flight(loss: float, delay_s: float, jitter_s: float, duration_s: float, log_dir: Path, seed: int) -> dict:
+def flight(loss: float, delay_s: float, jitter_s: float, duration_s: float, log_dir: Path, seed: int,
+           rate_hz: float = 50.0) -> dict:
     from sitl_ctl.runtime.pipeline import PipelineConfig
     from sitl_ctl.runtime.session import Session, SessionOptions
     from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
@@ -96,7 +97,7 @@ def flight(loss: float, delay_s: float, jitter_s: float, duration_s: float, log_
     proxy = LossyProxy(("127.0.0.1", veh.port), loss, delay_s, jitter_s, seed)
     proxy.start()
     try:
-        cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall")
+        cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall", rate_hz=rate_hz)
         opts = SessionOptions(url=f"udpout:127.0.0.1:{proxy.port}", pipeline=cfg, log_dir=log_dir, engage_now=True,
                               set_mode=True, duration_s=duration_s, stream_check_s=1.0)
         res = asyncio.run(Session(opts).run())
@@ -120,14 +121,17 @@ def main(argv=None) -> int:
     ap.add_argument("--jitter-ms", type=float, default=10.0)
     ap.add_argument("--duration", type=float, default=10.0, help="flight duration, s")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (the vehicle, the proxy and fly "
+                    "share one process here)")
     a = ap.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for pct in (float(x) for x in a.loss.split(",")):
-            r = flight(pct / 100.0, a.delay_ms / 1e3, a.jitter_ms / 1e3, a.duration, Path(tmp) / f"loss{pct:g}", a.seed)
+            r = flight(pct / 100.0, a.delay_ms / 1e3, a.jitter_ms / 1e3, a.duration, Path(tmp) / f"loss{pct:g}", a.seed,
+                       a.rate)
             rows.append(r)
             print(f"  loss {pct:g} %: {r['end_reason']} after {r['ticks']} ticks", file=sys.stderr, flush=True)
-    print(f"lossy_link: two-step hover, angles, {a.duration:g} s on the wall clock; each datagram dropped with "
+    print(f"lossy_link: two-step hover, angles, {a.rate:g} Hz, {a.duration:g} s on the wall clock; each datagram dropped with "
           f"the loss rate (each direction), the rest delayed {a.delay_ms:g} +- {a.jitter_ms:g} ms")
     print("| loss | ended | ticks | RMSE (m) | overruns | dropped / datagrams | released on the vehicle |")
     print("|-----:|-------|------:|---------:|---------:|--------------------:|:-----------------------:|")

@@ -790,12 +790,6 @@ class Session:
                          f"ticks {self.ticks}  overruns {ticker.stats.overruns}")
 
     # -- the watchdog -------------------------------------------------------------------
-    def _watchdog_limit_s(self) -> float:
-        """How long the event loop may stop before the watchdog releases: the stale limit in
-        real time; in lockstep the vehicle waits for our tick and flies nothing meanwhile, so
-        only a loop stuck as long as a silent lockstep link (``lockstep_timeout_s``) counts."""
-        return max(self.opts.stale_s, self.opts.lockstep_timeout_s) if self.lockstep else self.opts.stale_s
-
     def _watchdog_release(self) -> None:
         """From the watchdog thread: the output's release, sent without the event loop. Skipped
         this round if the loop is stuck inside one of its own sends (the lock is held)."""
@@ -813,8 +807,10 @@ class Session:
             self._tx_lock.release()
 
     def _start_watchdog(self) -> None:
-        if self.opts.watchdog and not self.cfg.dry_run:
-            self._watchdog = fs.LoopWatchdog(self._watchdog_limit_s(), self._watchdog_release).start(
+        """On the wall clock only: in lockstep the vehicle steps on our ticks alone, so a stuck
+        loop freezes it and nothing flies a stale command (a silent loop is a lost link to it)."""
+        if self.opts.watchdog and not self.cfg.dry_run and not self.lockstep:
+            self._watchdog = fs.LoopWatchdog(self.opts.stale_s, self._watchdog_release).start(
                 asyncio.get_running_loop())
 
     def _stop_watchdog(self) -> None:
