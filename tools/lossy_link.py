@@ -133,10 +133,10 @@ def main(argv=None) -> int:
             print(f"  loss {pct:g} %: {r['end_reason']} after {r['ticks']} ticks", file=sys.stderr, flush=True)
     print(f"lossy_link: two-step hover, angles, {a.rate:g} Hz, {a.duration:g} s on the wall clock; each datagram dropped with "
           f"the loss rate (each direction), the rest delayed {a.delay_ms:g} +- {a.jitter_ms:g} ms")
-    print("| loss | ended | ticks | RMSE (m) | overruns | dropped / datagrams | released on the vehicle |")
-    print("|-----:|-------|------:|---------:|---------:|--------------------:|:-----------------------:|")
+    print("| loss | ended | ticks | RMSE (mm) | overruns | dropped / datagrams | released on the vehicle |")
+    print("|-----:|-------|------:|----------:|---------:|--------------------:|:-----------------------:|")
     for r in rows:
-        rmse = "-" if r["rmse_m"] is None else f"{r['rmse_m']:.3f}"
+        rmse = "-" if r["rmse_m"] is None else f"{1e3 * r['rmse_m']:.2f}"
         print(f"| {100 * r['loss']:g} % | {r['end_reason']} | {r['ticks']} | {rmse} | {r['overruns']} | "
               f"{r['dropped']} / {r['datagrams']} | {'yes' if r['released'] else 'NO'} |")
     for r in rows:

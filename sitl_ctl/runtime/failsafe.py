@@ -143,8 +143,11 @@ class LoopWatchdog:
     ``start(loop)`` schedules a pet on ``loop`` every ``period_s`` (``call_later``) and starts
     the thread, which checks every ``period_s`` how long ago the loop last ran. Past
     ``limit_s`` it calls ``release()`` (which sends; it must not wait for the loop) and repeats
-    it every ``repeat_s`` while the loop stays stuck. ``fired`` says it happened, ``stuck_s``
-    for how long the loop was stuck when it did. ``stop()`` ends both."""
+    it every ``repeat_s`` while the loop stays stuck. It fires only once ``arm()`` has been
+    called (the session arms it when its first command has gone out: before that nothing of
+    ours is on the vehicle to release, and a first tick that loads its kernels may be slow).
+    ``fired`` says it happened, ``stuck_s`` for how long the loop was stuck when it did.
+    ``stop()`` ends both."""
 
     def __init__(self, limit_s: float, release: Callable[[], None], period_s: float | None = None,
                  repeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
@@ -158,6 +161,7 @@ class LoopWatchdog:
         self._thread: threading.Thread | None = None
         self._handle = None
         self._loop = None
+        self.armed = False
         self.fired = False
         self.stuck_s = math.nan
         self.releases = 0
@@ -176,12 +180,16 @@ class LoopWatchdog:
         self._thread.start()
         return self
 
+    def arm(self) -> None:
+        self._last_pet = self._clock()
+        self.armed = True
+
     def _run(self) -> None:
         next_release = -math.inf
         while not self._stop.wait(self.period_s):
             now = self._clock()
             stuck = now - self._last_pet
-            if stuck <= self.limit_s or now < next_release:
+            if not self.armed or stuck <= self.limit_s or now < next_release:
                 continue
             if not self.fired:
                 self.fired = True

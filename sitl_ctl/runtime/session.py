@@ -767,6 +767,8 @@ class Session:
             latency = t_sent - self.newest_rx_s if math.isfinite(self.newest_rx_s) else math.nan
             ticker.done(latency)
             self.ticks += 1
+            if self.ticks == 1 and self._watchdog is not None:
+                self._watchdog.arm()  # our first command is out: from now on there is something to release
             row = res.row
             row["loop.deadline_s"] = ticker.deadline_s
             row["loop.jitter_s"] = ticker.wake_s - ticker.deadline_s
