@@ -208,6 +208,9 @@ async def request_streams(link, streams: Mapping[str, float]) -> None:
     for name, hz in streams.items():
         msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
         ack = await link.set_message_interval_async(msg_id, hz, 1.0, 3)
+        if getattr(ack, "result", 0) is None:
+            raise PreflightError(f"no answer to SET_MESSAGE_INTERVAL for {name} after {ack.attempts} tries "
+                                 "(a lossy or dead link?)")
         if not getattr(ack, "accepted", True):
             raise PreflightError(f"vehicle refused SET_MESSAGE_INTERVAL for {name} at {hz:g} Hz ({ack})")
 
