@@ -63,7 +63,6 @@ from sitl_ctl.runlog import RunLog
 from sitl_ctl.runtime import failsafe as fs
 from sitl_ctl.runtime.ending import (EXIT_CODES, EXIT_FAILSAFE, EXIT_INTERRUPTED, EXIT_NOT_STARTED,  # noqa: F401
                                      EXIT_OK, EndReason)
-from sitl_ctl.runtime.failsafe import HEARTBEAT_PERIOD_S  # noqa: F401
 from sitl_ctl.runtime.loop import LockstepTicker, WallClockTicker, realtime_priority
 from sitl_ctl.runtime.outputs import OutputError, OutputMode, check_rates_allowed
 from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, TickError
