@@ -223,3 +223,25 @@ def test_a_second_sender_of_attitude_targets_ends_a_rates_session(tmp_path):
     assert res.preflight["watch_streams"] == {"ATTITUDE_TARGET": True}
     assert res.end_reason == EndReason.FOREIGN_CONTROL.value, res.detail
     assert "another party sends attitude targets" in res.detail and "thrust 0.9000" in res.detail
+
+
+def test_the_watchdog_fires_only_armed_and_only_while_the_loop_is_stuck():
+    from sitl_ctl.runtime.failsafe import LoopWatchdog
+
+    async def main(arm: bool):
+        calls = []
+        w = LoopWatchdog(0.15, lambda: calls.append(time.monotonic()), period_s=0.02).start(asyncio.get_running_loop())
+        await asyncio.sleep(0.2)  # the loop runs: pets keep it quiet
+        quiet = list(calls)
+        if arm:
+            w.arm()
+        time.sleep(0.6)  # the loop is stuck
+        during = list(calls)
+        await asyncio.sleep(0.2)
+        w.stop()
+        return quiet, during, w
+
+    quiet, during, w = asyncio.run(main(arm=True))
+    assert quiet == [] and len(during) >= 1 and w.fired and w.stuck_s > 0.15
+    quiet, during, w = asyncio.run(main(arm=False))
+    assert quiet == during == [] and not w.fired
