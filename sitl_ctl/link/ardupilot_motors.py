@@ -28,12 +28,17 @@ from typing import Callable, Mapping, Sequence
 
 from sitl_ctl.link.connection import Link, mavlink
 
-__all__ = ["HANDOVER_CHANNELS", "MOTOR_FUNCTIONS", "handover_plan", "take_motors", "give_motors_back",
-           "set_int_params"]
+__all__ = ["HANDOVER_CHANNELS", "MOTOR_FUNCTIONS", "handover_plan", "handover_functions", "take_motors",
+           "give_motors_back", "set_int_params"]
 
 HANDOVER_CHANNELS = (9, 10, 11, 12)  # motor i follows RCIN(8 + i): SERVOi_FUNCTION = 58 + i
 MOTOR_FUNCTIONS = (33, 34, 35, 36)  # SRV_Channel::k_motor1..4
 _RCIN1, _RCIN16 = 51, 66
+
+
+def handover_functions() -> dict[str, float]:
+    """SERVOi_FUNCTION -> RCIN(8 + i) (SRV_Channel::k_rcin1 = 51): outputs 1..4 follow RC 9..12."""
+    return {f"SERVO{i}_FUNCTION": float(_RCIN1 - 1 + ch) for i, ch in zip(range(1, 5), HANDOVER_CHANNELS)}
 
 
 class HandoverError(ValueError):
@@ -92,8 +97,7 @@ async def take_motors(link: Link, send: Callable, hold_us: Sequence[float]) -> l
     SERVOn_FUNCTION names the vehicle did not confirm (empty: all four switched)."""
     hold = _override(link, hold_us)
     send(hold)
-    return await set_int_params(link, send, {f"SERVO{i}_FUNCTION": 58.0 + i for i in range(1, 5)},
-                                between=lambda: send(hold))
+    return await set_int_params(link, send, handover_functions(), between=lambda: send(hold))
 
 
 async def give_motors_back(link: Link, send: Callable, restore: Mapping[str, float]) -> list[str]:
