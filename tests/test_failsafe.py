@@ -3,6 +3,7 @@ vehicle's RC_CHANNELS and releases control (unit rules, then a real second sende
 from __future__ import annotations
 
 import asyncio
+import math
 import threading
 import time
 
@@ -245,3 +246,30 @@ def test_the_watchdog_fires_only_armed_and_only_while_the_loop_is_stuck():
     assert quiet == [] and len(during) >= 1 and w.fired and w.stuck_s > 0.15
     quiet, during, w = asyncio.run(main(arm=False))
     assert quiet == during == [] and not w.fired
+
+
+def test_tilt_beyond_the_limit_trips_and_non_finite_attitude_too():
+    from sitl_ctl.frames import euler_to_q
+    from sitl_ctl.runtime.ending import EndReason
+    from sitl_ctl.runtime.failsafe import FailsafeLimits, Failsafes
+
+    checks = Failsafes(FailsafeLimits(max_tilt_deg=60.0), ())
+    assert checks.result(0.1, 0.0, euler_to_q(0.0, math.radians(59.0), 1.0)) is None
+    assert checks.result(0.1, 0.0, euler_to_q(math.radians(40.0), math.radians(40.0), 0.0)) is None  # 54.1 deg
+    reason, detail = checks.result(0.1, 0.0, euler_to_q(math.radians(-61.0), 0.0, -2.0))
+    assert reason is EndReason.TILT and "61.0 deg > 60 deg" in detail
+    assert checks.result(0.1, 0.0, [math.nan, math.nan, 0.0, 0.0])[0] is EndReason.TILT
+    assert checks.result(0.1, 0.0, None) is None  # no attitude: the tilt check is not made
+
+
+def test_a_session_tilting_beyond_max_tilt_ends_as_a_failsafe(tmp_path):
+    """A 5 m circle at 3 m/s needs ~10 deg of tilt (v^2/r = 1.8 m/s^2): with --max-tilt 5 the
+    session ends `tilt` (exit status of a failsafe) and releases, in lockstep on the embedded vehicle."""
+    from sitl_ctl.runtime.ending import EXIT_CODES, EXIT_FAILSAFE, EndReason
+    from sitl_ctl.runtime.fly import run_fly
+
+    d = run_fly(duration_s=4.0, trajectory="circle", trajectory_kw={"radius_m": 5.0, "omega_rad_s": 0.6},
+                max_tilt_deg=5.0, log_dir=tmp_path / "fly")
+    assert d["end_reason"] == "tilt" and "deg > 5 deg" in d["end_detail"], d["end_detail"]
+    assert EXIT_CODES[EndReason(d["end_reason"])] == EXIT_FAILSAFE
+    assert d["max_tilt_deg"] > 5.0

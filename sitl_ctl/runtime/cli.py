@@ -129,6 +129,8 @@ def print_summary(d: dict, err: bool = False) -> None:
 @click.option("--stale", "stale_s", type=float, default=0.2, show_default=True, help="A needed stream older than this (s) disengages.")
 @click.option("--max-error", "max_error_m", type=float, default=5.0, show_default=True,
               help="Horizontal tracking error (m) that disengages.")
+@click.option("--max-tilt", "max_tilt_deg", type=click.FloatRange(5.0, 90.0), default=60.0, show_default=True,
+              help="Tilt of the estimated attitude (deg) that disengages: a vehicle past it is being lost.")
 @click.option("--estimator", type=click.Choice(["autopilot", "ecf"]), default="autopilot", show_default=True)
 @click.option("--set-mode/--no-set-mode", default=None, help="Ask the vehicle for the output's flight mode.")
 @click.option("--realtime", is_flag=True,
@@ -155,6 +157,7 @@ def print_summary(d: dict, err: bool = False) -> None:
               help="Required for --output motors against anything but the embedded vehicle.")
 def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_s, pilot_sticks, rate_hz, duration_s,
         log_dir, overwrite, json_path, lockstep, engage_now, engage_channel, dry_run, sysid, stale_s, max_error_m,
+        max_tilt_deg,
         estimator, set_mode, realtime, takeoff_m, land, vehicle, signing_key, signing_passphrase, signing_setup, props_off):
     """Fly the thesis's semi-automatic mode: the controller holds or moves the horizontal
     position from where the vehicle is at engage; the pilot keeps the throttle.
@@ -208,7 +211,8 @@ def fly(connect, output, altitude, controller, gains, trajectory, stick_speed_m_
         d = run_fly(connect=connect, output=output, controller=controller, gains=gains, trajectory=trajectory,
                     rate_hz=rate_hz, duration_s=duration_s, log_dir=log_dir, lockstep=lockstep,
                     engage_now=engage_now, dry_run=dry_run, sysid=sysid, engage_channel=engage_channel,
-                    stale_s=stale_s, max_error_m=max_error_m, estimator=estimator, props_off=props_off,
+                    stale_s=stale_s, max_error_m=max_error_m, max_tilt_deg=max_tilt_deg, estimator=estimator,
+                    props_off=props_off,
                     set_mode=set_mode, status=_status_sink, notice=_notice_sink, realtime=realtime,
                     trajectory_kw=trajectory_kw, pilot_sticks=pilot_sticks, overwrite=overwrite, altitude=altitude,
                     takeoff_m=takeoff_m, land=land, vehicle=vehicle, signing_key=key, signing_setup=signing_setup)

@@ -22,6 +22,7 @@ class EndReason(str, Enum):
     NAN = "nan"
     EXCEPTION = "exception"
     TRACKING_ERROR = "tracking_error"
+    TILT = "tilt"  # the vehicle tilted beyond the limit: the controller has lost it
     PREFLIGHT_FAILED = "preflight_failed"
     LINK_LOST = "link_lost"
     NOT_ENGAGED = "not_engaged"
@@ -29,13 +30,13 @@ class EndReason(str, Enum):
 
 EXIT_OK = 0          # ended as asked: the duration flown, or the pilot took over with the switch
 EXIT_NOT_STARTED = 3  # preflight refused, no vehicle, never engaged
-EXIT_FAILSAFE = 4     # a failsafe released control: link, heartbeat, stale data, tracking, NaN, exception
+EXIT_FAILSAFE = 4     # a failsafe released control: link, heartbeat, stale data, tracking, tilt, NaN, exception
 EXIT_INTERRUPTED = 5  # a signal: Ctrl-C, SIGTERM, SIGHUP, SIGQUIT
 EXIT_CODES: dict[EndReason, int] = {
     EndReason.DURATION: EXIT_OK, EndReason.SWITCH: EXIT_OK,
     EndReason.PREFLIGHT_FAILED: EXIT_NOT_STARTED, EndReason.NOT_ENGAGED: EXIT_NOT_STARTED,
     EndReason.HEARTBEAT_LOST: EXIT_FAILSAFE, EndReason.STALE_STREAM: EXIT_FAILSAFE, EndReason.NAN: EXIT_FAILSAFE,
-    EndReason.EXCEPTION: EXIT_FAILSAFE, EndReason.TRACKING_ERROR: EXIT_FAILSAFE, EndReason.LINK_LOST: EXIT_FAILSAFE,
+    EndReason.EXCEPTION: EXIT_FAILSAFE, EndReason.TRACKING_ERROR: EXIT_FAILSAFE, EndReason.TILT: EXIT_FAILSAFE, EndReason.LINK_LOST: EXIT_FAILSAFE,
     EndReason.STALLED: EXIT_FAILSAFE, EndReason.FOREIGN_CONTROL: EXIT_FAILSAFE,
     EndReason.SIGINT: EXIT_INTERRUPTED, EndReason.SIGTERM: EXIT_INTERRUPTED, EndReason.SIGHUP: EXIT_INTERRUPTED,
     EndReason.SIGQUIT: EXIT_INTERRUPTED,

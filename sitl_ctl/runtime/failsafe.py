@@ -69,6 +69,9 @@ class FailsafeLimits:
     max_error_m: float = 5.0
     gps_stale_s: float = 1.0
     stale_limit: dict[str, float] = field(default_factory=dict)  # per stream, where not stale_s
+    # A tilt no position law in hover-to-cruise flight asks for: past it the vehicle is being
+    # lost (flipping), whatever the position error says yet.
+    max_tilt_deg: float = 60.0
 
 
 class Failsafes:
@@ -96,11 +99,17 @@ class Failsafes:
             return EndReason.STALE_STREAM, ", ".join(f"{n} {a:.3f} s old" for n, a in stale)
         return None
 
-    def result(self, horizontal_error_m: float, gps_age_s: float = 0.0) -> Trip | None:
-        """After the tick: the estimate's GPS fix (ecf) and the tracking error."""
+    def result(self, horizontal_error_m: float, gps_age_s: float = 0.0, q=None) -> Trip | None:
+        """After the tick: the estimate's GPS fix (ecf), the tilt of the estimated attitude
+        ``q`` (w, x, y, z: cos tilt = 1 - 2 (x^2 + y^2)) and the tracking error."""
         lim = self.limits
         if gps_age_s > lim.gps_stale_s:
             return EndReason.STALE_STREAM, f"GPS fix in the estimate {gps_age_s:.3f} s old"
+        if q is not None:
+            cos_tilt = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
+            if not cos_tilt >= math.cos(math.radians(lim.max_tilt_deg)):
+                tilt = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt)))) if math.isfinite(cos_tilt) else math.nan
+                return EndReason.TILT, f"tilt {tilt:.1f} deg > {lim.max_tilt_deg:g} deg"
         if horizontal_error_m > lim.max_error_m:
             return EndReason.TRACKING_ERROR, f"horizontal error {horizontal_error_m:.2f} m > {lim.max_error_m:g} m"
         return None

@@ -40,7 +40,7 @@ def default_log_dir() -> Path:
 
 def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gains=None, trajectory="hover",
             rate_hz=100.0, duration_s=20.0, log_dir=None, lockstep=None, engage_now=None, dry_run=False,
-            sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, estimator="autopilot",
+            sysid=255, engage_channel=7, stale_s=0.2, max_error_m=5.0, max_tilt_deg=60.0, estimator="autopilot",
             props_off=False, set_mode=None, status=None, notice=None, vehicle_seed=0, overwrite=False, realtime=False,
             trajectory_kw=None, pilot_sticks=None, altitude=None, takeoff_m=None, land=False, vehicle=None,
             signing_key=None, signing_setup=False) -> dict:
@@ -123,7 +123,7 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
             signing = Signing(signing_key, initial_timestamp=t0)
         opts = SessionOptions(url=connect, pipeline=cfg, duration_s=duration_s, log_dir=log_dir, sysid=sysid,
                               engage_now=bool(engage_now), engage_channel=engage_channel, stale_s=stale_s,
-                              max_error_m=max_error_m, set_mode=bool(set_mode), props_off_confirmed=props_off,
+                              max_error_m=max_error_m, max_tilt_deg=max_tilt_deg, set_mode=bool(set_mode), props_off_confirmed=props_off,
                               status=status, notice=notice, realtime=realtime, overwrite=overwrite,
                               motors_handover=mode is OutputMode.MOTORS, takeoff_m=takeoff_m, land=land,
                               signing=signing)

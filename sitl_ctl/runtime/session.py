@@ -133,6 +133,7 @@ class SessionOptions:
     stale_s: float = 0.2
     heartbeat_timeout_s: float = 1.0
     max_error_m: float = 5.0
+    max_tilt_deg: float = 60.0  # tilt of the estimated attitude that ends the session (runtime/failsafe.py)
     gps_stale_s: float = 1.0  # ecf: the estimate's GPS fix older than this (5 missed 5 Hz fixes) disengages
     release_s: float = 0.5
     silent_release_s: float = 5.0  # vehicle gone silent: keep releasing until it is heard again
@@ -689,7 +690,8 @@ class Session:
 
     def _failsafes(self) -> fs.Failsafes:
         o = self.opts
-        limits = fs.FailsafeLimits(o.stale_s, o.heartbeat_timeout_s, o.max_error_m, o.gps_stale_s, self._stale_limit)
+        limits = fs.FailsafeLimits(o.stale_s, o.heartbeat_timeout_s, o.max_error_m, o.gps_stale_s, self._stale_limit,
+                                   o.max_tilt_deg)
         return fs.Failsafes(limits, pf.stale_checked(self.cfg, self._rc, self._pilot))
 
     def _disengage_reason(self) -> str | None:
@@ -791,7 +793,7 @@ class Session:
                 self.log.checkpoint(self.runlog_path)  # a killed session loses at most ~1 s of rows
             elapsed = row["t_s"] - pipe.t_engage_s
             trip = checks.result(res.horizontal_error_m,
-                                 res.state.ages_s.get("gps", 0.0) if self.cfg.estimator == "ecf" else 0.0)
+                                 res.state.ages_s.get("gps", 0.0) if self.cfg.estimator == "ecf" else 0.0, res.state.q)
             if trip:
                 self.stop(*trip)
                 break
@@ -961,7 +963,7 @@ class Session:
                                   "url": self.opts.url, "duration_s": self.opts.duration_s,
                                   "engage_now": self.opts.engage_now, "engage_channel": self.opts.engage_channel,
                                   "sysid": self.opts.sysid, "stale_s": self.opts.stale_s,
-                                  "max_error_m": self.opts.max_error_m},
+                                  "max_error_m": self.opts.max_error_m, "max_tilt_deg": self.opts.max_tilt_deg},
                               "preflight": self.preflight, "tlog": str(self.tlog_path)})
         loop_summary = self.ticker.stats.summary() if self.ticker is not None else {}
         loop_summary["lockstep"] = self.lockstep
