@@ -509,7 +509,7 @@ class Session:
         ArduCopter arms only at idle throttle, and ALT_HOLD entered with the stick there
         descends (the vehicle waits in GUIDED, holding its position, meanwhile)."""
         from sitl_ctl.link import ardupilot_flight as af
-        from sitl_ctl.link.params import ParamClient
+        from sitl_ctl.link.params import COPTER_DEAD_ZONE_US, rc_channel, rc_map
 
         def ended() -> bool:  # a signal (Ctrl-C) while waiting
             return self.end_reason is not None
@@ -521,10 +521,10 @@ class Session:
             raise PreflightError(str(exc)) from None
         if pf.PREFERRED_MODE[self.mode] != pf.COPTER_MODE_NUMBERS["ALT_HOLD"]:
             return
-        ch = int(params.get("RCMAP_THROTTLE", 3))
-        thr_dz = await ParamClient(self.link).read_async("THR_DZ", 0.3, 2)
-        band = af.throttle_hold_band_us(params.get(f"RC{ch}_MIN", 1000.0), params.get(f"RC{ch}_MAX", 2000.0),
-                                        100.0 if thr_dz is None else thr_dz)
+        ch = rc_map(params)[2]  # RCMAP_THROTTLE
+        cal = rc_channel(params, ch, COPTER_DEAD_ZONE_US["throttle"])  # ArduPilot's defaults where unread
+        thr_dz = params.get("THR_DZ")  # read in preflight; ArduCopter's default 100
+        band = af.throttle_hold_band_us(cal["MIN"], cal["MAX"], 100.0 if thr_dz is None else thr_dz)
         self._notice(f"takeoff: holding in GUIDED; centre the throttle (RC{ch} {band[0]:.0f}..{band[1]:.0f} us) "
                   f"to go on in ALT_HOLD")
         try:
