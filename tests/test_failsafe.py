@@ -55,11 +55,29 @@ def test_two_senders_taking_turns_in_the_reports_are_caught():
     assert said[:4] == [None] * 4 and said[4] is not None and "RC1" in said[4]
 
 
+def _fly_beside(veh, intruder, stop: threading.Event, tmp_path, output: str):
+    """A 15 s two-step hover session on ``veh`` (wall clock) while ``intruder`` runs in a
+    thread; the intruder is told to stop and the vehicle stopped on every way out."""
+    from sitl_ctl.runtime.pipeline import PipelineConfig
+    from sitl_ctl.runtime.session import Session, SessionOptions
+
+    th = threading.Thread(target=intruder, daemon=True)
+    th.start()
+    try:
+        cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall", output=output)
+        opts = SessionOptions(url=veh.url, pipeline=cfg, log_dir=tmp_path / "log", engage_now=True, set_mode=True,
+                              duration_s=15.0, stream_check_s=0.5)
+        return asyncio.run(Session(opts).run())
+    finally:
+        stop.set()
+        th.join(5)
+        veh.stop()
+
+
 @pytest.mark.integration
 def test_a_second_sender_on_our_channels_ends_the_session(tmp_path):
     from sitl_ctl.link.connection import mavlink, open_link
-    from sitl_ctl.runtime.pipeline import PipelineConfig
-    from sitl_ctl.runtime.session import EndReason, Session, SessionOptions
+    from sitl_ctl.runtime.session import EndReason
     from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
 
     veh = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", start_mode="ALT_HOLD"), mode="thread").start()
@@ -72,17 +90,7 @@ def test_a_second_sender_on_our_channels_ends_the_session(tmp_path):
                 link.send(mavlink.MAVLink_rc_channels_override_message(1, 1, 1900, 0, 0, 0, 0, 0, 0, 0))
                 time.sleep(0.005)
 
-    th = threading.Thread(target=intruder, daemon=True)
-    th.start()
-    try:
-        cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall")
-        opts = SessionOptions(url=veh.url, pipeline=cfg, log_dir=tmp_path / "log", engage_now=True, set_mode=True,
-                              duration_s=15.0, stream_check_s=0.5)
-        res = asyncio.run(Session(opts).run())
-    finally:
-        stop.set()
-        th.join(5)
-        veh.stop()
+    res = _fly_beside(veh, intruder, stop, tmp_path, "angles")
     assert res.end_reason == EndReason.FOREIGN_CONTROL.value, res.detail
     assert "another party overrides RC1" in res.detail and "1900 us" in res.detail
 
@@ -193,8 +201,7 @@ def test_a_second_sender_of_attitude_targets_ends_a_rates_session(tmp_path):
     shows in its ATTITUDE_TARGET report; the session releases with the reason."""
     from sitl_ctl.link.connection import mavlink, open_link
     from sitl_ctl.link.params import ParamClient
-    from sitl_ctl.runtime.pipeline import PipelineConfig
-    from sitl_ctl.runtime.session import EndReason, Session, SessionOptions
+    from sitl_ctl.runtime.session import EndReason
     from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
 
     veh = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", start_mode="GUIDED_NOGPS"), mode="thread").start()
@@ -210,17 +217,7 @@ def test_a_second_sender_of_attitude_targets_ends_a_rates_session(tmp_path):
                 link.send(_target(0.9, mask=7))  # body rates ignored: level, thrust 0.9
                 time.sleep(0.005)
 
-    th = threading.Thread(target=intruder, daemon=True)
-    th.start()
-    try:
-        cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall", output="rates")
-        opts = SessionOptions(url=veh.url, pipeline=cfg, log_dir=tmp_path / "log", engage_now=True, set_mode=True,
-                              duration_s=15.0, stream_check_s=0.5)
-        res = asyncio.run(Session(opts).run())
-    finally:
-        stop.set()
-        th.join(5)
-        veh.stop()
+    res = _fly_beside(veh, intruder, stop, tmp_path, "rates")
     assert res.preflight["watch_streams"] == {"ATTITUDE_TARGET": True}
     assert res.end_reason == EndReason.FOREIGN_CONTROL.value, res.detail
     assert "another party sends attitude targets" in res.detail and "thrust 0.9000" in res.detail
