@@ -119,7 +119,8 @@ def test_px4_ctrl_c_and_lost_stream_hand_back_to_loiter(px4_airborne, tmp_path):
         task = asyncio.ensure_future(s.run())
         while s.ticks < 200 and not task.done():
             await asyncio.sleep(0.01)
-        os.kill(os.getpid(), signal.SIGINT)
+        if not task.done():  # a session that ended by itself: its reason fails the test below
+            os.kill(os.getpid(), signal.SIGINT)
         return await task
 
     res = asyncio.run(interrupt())
