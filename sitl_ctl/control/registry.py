@@ -136,6 +136,20 @@ def register(kind: ControllerKind, factory: str, default_preset: str) -> None:
     DEFAULT_PRESET[kind] = default_preset
 
 
+# (kind, output) -> the preset ``fly`` uses there when none is given. The rates output hands
+# omega_alpha to the autopilot's own rate loop, whose yaw axis is slow: the four-step
+# preset's yaw attitude gain (K3 yaw) is lowered for it (4step-rates.toml says why).
+OUTPUT_PRESET: dict[tuple[ControllerKind, str], str] = {
+    (ControllerKind.FOUR_STEP, "rates"): "4step-rates",
+}
+
+
+def output_preset(kind: ControllerKind | str, output: str) -> str | None:
+    """The preset a controller flies with by default in this output mode (angles, rates,
+    motors) when it differs from its DEFAULT_PRESET, else None."""
+    return OUTPUT_PRESET.get((ControllerKind(kind), output))
+
+
 def packaged_presets() -> list[str]:
     folder = resources.files("sitl_ctl") / "data" / "gains"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))

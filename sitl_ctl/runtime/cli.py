@@ -98,7 +98,8 @@ def print_summary(d: dict, err: bool = False) -> None:
                    "sends (default for rates and motors); auto: the controller's own thrust (App. D), tracking "
                    "the trajectory's altitude too (rates and motors).")
 @controller_option(DEFAULT_CONTROLLER)
-@click.option("--gains", default=None, help="Gain preset name or TOML file (default: the controller's).")
+@click.option("--gains", default=None, help="Gain preset name or TOML file (default: the controller's; four-step in "
+              "rates: 4step-rates, a slower yaw gain for the autopilot's rate loop).")
 @click.option("--trajectory", type=TrajectoryParam(), default=None,
               help=trajectory_help() + " Anchored where the vehicle is at engage: the path starts there, its "
                    "north, east, altitude and heading are relative to that point. "

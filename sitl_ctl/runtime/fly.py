@@ -80,6 +80,11 @@ def run_fly(*, connect=None, output="angles", controller=DEFAULT_CONTROLLER, gai
                        "an autopilot (--connect)")
     if pilot_sticks is not None and connect is not None:
         raise BadInput("--pilot-sticks: a scripted pilot flies the embedded vehicle only (no --connect)")
+    if gains is None:  # the controller's preset for this output, where it has one (registry.OUTPUT_PRESET)
+        from sitl_ctl.control.registry import ControllerKind, output_preset
+
+        if controller in {k.value for k in ControllerKind}:  # else building the pipeline below says so
+            gains = output_preset(controller, mode.value)
     cfg = PipelineConfig(output=output, controller=controller, gains=gains, trajectory=trajectory,
                          trajectory_kw=dict(trajectory_kw or {}), rate_hz=rate_hz,
                          time_base="lockstep" if lockstep else "wall", estimator=estimator, dry_run=dry_run,
