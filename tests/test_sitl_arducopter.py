@@ -340,6 +340,42 @@ def test_rates_in_guided_nogps_hold_the_altitude_and_hand_back_in_alt_hold(arduc
         f.pilot.set_mode("ALT_HOLD")
 
 
+def test_four_step_in_rates_keeps_its_heading_and_tracks_a_circle(arducopter_hover):
+    """Four-step in ``rates`` with fly's default preset for it (4step-rates): a hover, then
+    the 5 m circle at 2 m/s. With 4step-sampled's yaw gain (K3 yaw 20) the heading
+    oscillated against ArduCopter's slower yaw rate loop and grew until the vehicle flipped
+    (a tracking-error exit at 116 deg tilt within 20 s). Checked: both flights end by
+    duration, upright, the heading held, the circle tracked loosely."""
+    import numpy as np
+
+    from sitl_ctl.runlog import load
+
+    f = arducopter_hover
+    alt0 = _hovering(f)
+    f.pilot.set_param("GUID_OPTIONS", 8)
+    try:
+        for name, traj, dur, rmse_max in (("4step-rates-hover", "hover", "8", 0.3),
+                                          ("4step-rates-circle", "circle:radius=5,speed=2", "20", 0.5)):
+            d, code, out, _ = _fly(f, name, "--output", "rates", "--altitude", "hold", "--controller", "four-step",
+                                   "--set-mode", "--engage-now", "--trajectory", traj, "--duration", dur)
+            print(out)
+            print(name, "rmse", d.get("rmse_position_m"), "max", d.get("max_position_error_m"),
+                  "max tilt", d.get("max_tilt_deg"))
+            assert code == 0 and d["end_reason"] == "duration", out
+            assert d["gains"] == "4step-rates"
+            assert d["rmse_position_m"] < rmse_max and d["max_tilt_deg"] < 30.0, d
+            arrays, _ = load(f.log_dir / name / "log" / "controller.npz")
+            yaw = np.unwrap(arrays["euler_rad"][:, 2])
+            assert np.degrees(np.ptp(yaw)) < 10.0, f"heading swung {np.degrees(np.ptp(yaw)):.1f} deg"
+            s = f.pilot.wait(lambda s: s["mode"] == ALT_HOLD, 3.0, "handed back in ALT_HOLD")
+            assert s["armed"] and abs(s["alt_m"] - alt0) < 1.5, (s, alt0)
+            f.pilot.set_mode("ALT_HOLD")
+            _hovering(f)
+    finally:
+        f.pilot.set_param("GUID_OPTIONS", 0)
+        f.pilot.set_mode("ALT_HOLD")
+
+
 MOTOR_FUNCTIONS = (33, 34, 35, 36)  # SERVO1..4_FUNCTION = Motor1..4, ArduCopter's own mixer
 
 
