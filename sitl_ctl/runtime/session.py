@@ -505,9 +505,10 @@ class Session:
                                             else round(time.monotonic() - self._offboard.t_switch, 3))
 
     async def _takeoff(self, params: dict) -> None:
-        """GUIDED takeoff; for ALT_HOLD also wait for the pilot's throttle in its hold band:
-        ArduCopter arms only at idle throttle, and ALT_HOLD entered with the stick there
-        descends (the vehicle waits in GUIDED, holding its position, meanwhile)."""
+        """GUIDED takeoff; for ALT_HOLD, and for ``--altitude hold`` (our own climb-rate map of
+        the stick, control/altitude.py), also wait for the pilot's throttle in its hold band:
+        ArduCopter arms only at idle throttle, and a climb-rate stick left there descends at
+        full rate (the vehicle waits in GUIDED, holding its position, meanwhile)."""
         from sitl_ctl.link import ardupilot_flight as af
         from sitl_ctl.link.params import COPTER_DEAD_ZONE_US, rc_channel, rc_map
 
@@ -519,21 +520,23 @@ class Session:
                                                          ready_timeout_s=self.opts.ready_timeout_s, say=self._notice)
         except af.TakeoffError as exc:
             raise PreflightError(str(exc)) from None
-        if pf.PREFERRED_MODE[self.mode] != pf.COPTER_MODE_NUMBERS["ALT_HOLD"]:
-            return
+        alt_hold = pf.PREFERRED_MODE[self.mode] == pf.COPTER_MODE_NUMBERS["ALT_HOLD"]
+        if not (alt_hold or self.cfg.altitude == "hold"):
+            return  # pilot throttle passed through as is, or --altitude auto: the stick is not read
+        then = "in ALT_HOLD" if alt_hold else "(--altitude hold: the stick is a climb rate, mid holds)"
         ch = rc_map(params)[2]  # RCMAP_THROTTLE
         cal = rc_channel(params, ch, COPTER_DEAD_ZONE_US["throttle"])  # ArduPilot's defaults where unread
         thr_dz = params.get("THR_DZ")  # read in preflight; ArduCopter's default 100
         band = af.throttle_hold_band_us(cal["MIN"], cal["MAX"], 100.0 if thr_dz is None else thr_dz)
         self._notice(f"takeoff: holding in GUIDED; centre the throttle (RC{ch} {band[0]:.0f}..{band[1]:.0f} us) "
-                  f"to go on in ALT_HOLD")
+                  f"to go on {then}")
         try:
             ok, pwm = await af.wait_throttle_centred(self.link, band, self.opts.engage_timeout_s, ch, ended)
         except af.TakeoffError as exc:
             raise PreflightError(str(exc)) from None
         if not ok:
-            raise PreflightError(f"the pilot's throttle (RC{ch}) reads {pwm} us, outside ALT_HOLD's hold band "
-                                 f"{band[0]:.0f}..{band[1]:.0f} us: ALT_HOLD would climb or sink; the vehicle "
+            raise PreflightError(f"the pilot's throttle (RC{ch}) reads {pwm} us, outside the hold band "
+                                 f"{band[0]:.0f}..{band[1]:.0f} us: the vehicle would climb or sink; it "
                                  f"stays in GUIDED")
 
     async def _land(self) -> dict:
