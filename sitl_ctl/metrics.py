@@ -17,6 +17,9 @@ def tilt_deg(q: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(c))
 
 
+TRACKING_KEYS = ("t_s", "true_p_ned_m", "p_ned_m", "p_d", "true_q", "q", "saturated")  # what it reads
+
+
 def tracking_summary(arrays: Mapping[str, np.ndarray], *, horizontal_only: bool = False,
                      settle_s: float = 0.0) -> dict[str, float | bool | None]:
     """rmse/final/max position error, max tilt, saturation fraction, diverged.

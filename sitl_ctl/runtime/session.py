@@ -194,6 +194,9 @@ class SessionResult:
         return d
 
 
+ALTITUDE_KEYS = ("p_ned_m", "alt.target_m")  # what altitude_summary reads
+
+
 def altitude_summary(arrays) -> dict:
     """Altitude error RMSE and max (m): against our altitude target (``alt.target_m``, hold
     and auto), else against the altitude at engage (pilot: how far the pilot's altitude moved)."""
@@ -955,7 +958,7 @@ class Session:
         os.replace(tmp, path)
 
     def _finish(self) -> SessionResult:
-        from sitl_ctl.metrics import tracking_summary
+        from sitl_ctl.metrics import TRACKING_KEYS, tracking_summary
 
         reason = self.end_reason or EndReason.EXCEPTION
         self.log.meta.update({"kind": "fly", "end_reason": reason.value, "end_detail": self.detail,
@@ -979,7 +982,7 @@ class Session:
         except Exception as exc:
             self.detail += f" (link close: {exc})"
         self.log.save(self.runlog_path)
-        arrays = self.log.arrays()
+        arrays = self.log.arrays(TRACKING_KEYS + ALTITUDE_KEYS)  # only what the metrics read: a long log stays on disk
         if len(self.log):
             tracking = tracking_summary(arrays, horizontal_only=True)
             tracking.update(altitude_summary(arrays))
