@@ -8,7 +8,8 @@ machine changes only the wall time) for ``--minutes`` of simulated time. Every
 ``--sample-s`` simulated seconds a tick hook (``SessionOptions.tick_hook``) records this
 process's resident set size (/proc/self/status VmRSS) and, with ``--tracemalloc``, the
 Python heap (tracemalloc's current size; it slows the flight down). Growth is reported from
-the first sample after the warm-up minute to the last, and per simulated hour.
+the first sample after the warm-up minute to the last, and per simulated hour; the peak RSS
+(VmHWM) once the session has returned includes the final save of the logs.
 
 At the end every log is read back: controller.npz (``runlog.load``: one row per tick),
 the tlog (``replay.tlog.TlogReader``: frames, damage counters) and session.json.
@@ -25,10 +26,10 @@ import tracemalloc
 from pathlib import Path
 
 
-def rss_mb() -> float:
+def rss_mb(field: str = "VmRSS") -> float:
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
 
@@ -66,6 +67,7 @@ def soak(minutes: float, sample_s: float, log_dir: Path, use_tracemalloc: bool, 
         opts = SessionOptions(url=veh.url, pipeline=cfg, log_dir=log_dir, engage_now=True, set_mode=True,
                               duration_s=minutes * 60.0, stream_check_s=0.5, tick_hook=hook)
         res = asyncio.run(Session(opts).run())
+        peak = rss_mb("VmHWM")  # before the reads below: the flight and its final save
     finally:
         veh.stop()
     wall = time.monotonic() - t0
@@ -82,6 +84,7 @@ def soak(minutes: float, sample_s: float, log_dir: Path, use_tracemalloc: bool, 
             "overruns": res.loop.get("overruns"), "rmse_m": res.tracking.get("rmse_position_m"),
             "rss_first_mb": round(after[0][1], 1), "rss_last_mb": round(after[-1][1], 1),
             "rss_growth_mb": round(growth, 1), "rss_growth_mb_per_h": round(growth / span_h, 1),
+            "rss_peak_mb": round(peak, 1),
             "heap_growth_mb": round(heap_growth, 2) if use_tracemalloc else None,
             "controller_rows": int(len(arrays["t_s"])), "controller_meta_end": meta.get("end_reason"),
             "tlog_messages": n_tlog, "tlog_bad_frames": rd.stats.bad_frames,
@@ -103,7 +106,8 @@ def main(argv=None) -> int:
     print(f"soak: {r['minutes']:g} simulated min, lockstep, two-step circle: ended {r['end_reason']} "
           f"({r['detail']}), {r['ticks']} ticks in {r['wall_s']} s wall ({r['speed_x']}x real time)")
     print(f"  RSS {r['rss_first_mb']} -> {r['rss_last_mb']} MB after the first minute: {r['rss_growth_mb']:+} MB "
-          f"({r['rss_growth_mb_per_h']:+} MB per simulated hour)"
+          f"({r['rss_growth_mb_per_h']:+} MB per simulated hour), peak {r['rss_peak_mb']} MB "
+          f"with the final save"
           + ("" if r["heap_growth_mb"] is None else f"; Python heap {r['heap_growth_mb']:+} MB"))
     print(f"  overruns {r['overruns']}, RMSE {r['rmse_m']:.3f} m")
     print(f"  logs: controller.npz {r['controller_rows']} rows (end {r['controller_meta_end']}), tlog "
