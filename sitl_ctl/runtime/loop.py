@@ -56,6 +56,7 @@ import os
 import struct
 import sys
 import time
+from array import array
 from dataclasses import dataclass, field
 from typing import Awaitable, Callable
 
@@ -80,13 +81,14 @@ def check_rate(rate_hz: float) -> float:
 
 @dataclass
 class LoopStats:
-    """Per-tick timing; all times on the monotonic clock (s)."""
+    """Per-tick timing; all times on the monotonic clock (s). Kept as packed doubles (8 bytes a
+    value, not a list's 32): a long flight's four series stay ~12 MB per hour at 100 Hz."""
 
     rate_hz_target: float
-    deadline_s: list[float] = field(default_factory=list)
-    wake_s: list[float] = field(default_factory=list)
-    end_s: list[float] = field(default_factory=list)
-    latency_s: list[float] = field(default_factory=list)  # NaN where the tick used no input
+    deadline_s: array = field(default_factory=lambda: array("d"))
+    wake_s: array = field(default_factory=lambda: array("d"))
+    end_s: array = field(default_factory=lambda: array("d"))
+    latency_s: array = field(default_factory=lambda: array("d"))  # NaN where the tick used no input
     overruns: int = 0
 
     def record(self, deadline_s: float, wake_s: float, end_s: float, latency_s: float = math.nan) -> None:
