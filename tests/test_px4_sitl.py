@@ -262,6 +262,7 @@ def test_px4_highres_imu_units_clock_and_compass(px4_sitl):
 
     dec = Decoder()
     hr, imu, mag, att, gps, q = [], [], [], [], None, None
+    att_rates = []  # ATTITUDE's body rates (rad/s), to check the gyro's units whatever the motion
     with open_link(px4_sitl.offboard_url) as link:
         link.wait_heartbeat(10.0)
         link.set_message_interval(mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 100.0)
@@ -278,6 +279,7 @@ def test_px4_highres_imu_units_clock_and_compass(px4_sitl):
                             mag.append((r, q))  # with the newest attitude, to take it to NED
                 elif mt == "ATTITUDE":
                     att.append((m.time_boot_ms * 1e-3, hr[-1].time_usec * 1e-6 if hr else math.nan))
+                    att_rates.append((m.rollspeed, m.pitchspeed, m.yawspeed))
                 elif mt == "ATTITUDE_QUATERNION":
                     q = np.array([m.q1, m.q2, m.q3, m.q4])
                 elif mt == "GPS_RAW_INT" and m.fix_type >= 3:
@@ -295,7 +297,9 @@ def test_px4_highres_imu_units_clock_and_compass(px4_sitl):
     acc = np.array([s.accel_m_s2 for s in imu])
     gyro = np.array([s.gyro_rad_s for s in imu])
     assert abs(np.median(np.linalg.norm(acc, axis=1)) - 9.81) < 0.3 and np.median(acc[:, 2]) < -9.0
-    assert np.median(np.linalg.norm(gyro, axis=1)) < 0.05
+    # rad/s as ATTITUDE's rates (the vehicle may be hovering after another test: not at rest)
+    w_gyro, w_att = np.median(np.linalg.norm(gyro, axis=1)), np.median(np.linalg.norm(att_rates, axis=1))
+    assert abs(w_gyro - w_att) < 0.05 + 0.3 * w_att, (w_gyro, w_att)
     assert 0 < len(mag) == new < len(hr)  # a repeated reading is no sample
     pairs = [(r, qq) for r, qq in mag if qq is not None]
     assert pairs
