@@ -80,6 +80,7 @@ class Failsafes:
     def __init__(self, limits: FailsafeLimits, checked: Sequence[str]) -> None:
         self.limits = limits
         self.checked = tuple(checked)
+        self._cos_max_tilt = math.cos(math.radians(limits.max_tilt_deg))  # once, not per tick
 
     def loop_stalled(self, gap_s: float) -> Trip | None:
         """Our own process stalled (SIGSTOP, swap, a blocking call) between two wakes: what it
@@ -107,7 +108,7 @@ class Failsafes:
             return EndReason.STALE_STREAM, f"GPS fix in the estimate {gps_age_s:.3f} s old"
         if q is not None:
             cos_tilt = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
-            if not cos_tilt >= math.cos(math.radians(lim.max_tilt_deg)):
+            if not cos_tilt >= self._cos_max_tilt:
                 tilt = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt)))) if math.isfinite(cos_tilt) else math.nan
                 return EndReason.TILT, f"tilt {tilt:.1f} deg > {lim.max_tilt_deg:g} deg"
         if horizontal_error_m > lim.max_error_m:
