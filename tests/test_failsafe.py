@@ -55,7 +55,7 @@ def test_two_senders_taking_turns_in_the_reports_are_caught():
     assert said[:4] == [None] * 4 and said[4] is not None and "RC1" in said[4]
 
 
-def _fly_beside(veh, intruder, stop: threading.Event, tmp_path, output: str):
+def _fly_beside(veh, intruder, stop: threading.Event, tmp_path, output: str, **opts):
     """A 15 s two-step hover session on ``veh`` (wall clock) while ``intruder`` runs in a
     thread; the intruder is told to stop and the vehicle stopped on every way out."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
@@ -66,7 +66,7 @@ def _fly_beside(veh, intruder, stop: threading.Event, tmp_path, output: str):
     try:
         cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall", output=output)
         opts = SessionOptions(url=veh.url, pipeline=cfg, log_dir=tmp_path / "log", engage_now=True, set_mode=True,
-                              duration_s=15.0, stream_check_s=0.5)
+                              duration_s=15.0, stream_check_s=0.5, **opts)
         return asyncio.run(Session(opts).run())
     finally:
         stop.set()
@@ -93,6 +93,33 @@ def test_a_second_sender_on_our_channels_ends_the_session(tmp_path):
     res = _fly_beside(veh, intruder, stop, tmp_path, "angles")
     assert res.end_reason == EndReason.FOREIGN_CONTROL.value, res.detail
     assert "another party overrides RC1" in res.detail and "1900 us" in res.detail
+
+
+@pytest.mark.integration
+def test_a_second_sender_on_the_motor_channels_ends_a_motors_session(tmp_path):
+    """motors: outputs 1..4 follow RC 9..12, which carry our override; another sender's
+    value on RC 9 shows in RC_CHANNELS; the session releases and the SERVOn functions are
+    restored."""
+    from sitl_ctl.link.connection import mavlink, open_link
+    from sitl_ctl.runtime.session import EndReason
+    from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
+
+    veh = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", start_mode="ALT_HOLD"), mode="thread").start()
+    sim = veh.server.sim
+    stop = threading.Event()
+
+    def intruder():
+        time.sleep(3.0)
+        with open_link(veh.url, source_system=255, source_component=191) as link:
+            while not stop.is_set():
+                link.send(mavlink.MAVLink_rc_channels_override_message(1, 1, *([65535] * 8), 1234,
+                                                                        *([65535] * 9)))  # RC 9 only
+                time.sleep(0.005)
+
+    res = _fly_beside(veh, intruder, stop, tmp_path, "motors", motors_handover=True)
+    assert res.end_reason == EndReason.FOREIGN_CONTROL.value, res.detail
+    assert "another party overrides RC9" in res.detail and "1234 us" in res.detail
+    assert [int(sim.params[f"SERVO{i}_FUNCTION"][0]) for i in range(1, 5)] == [33, 34, 35, 36]
 
 
 def _vehicle_with_overrides_that_never_time_out(**kw):
@@ -180,6 +207,43 @@ def test_attitude_targets_we_did_not_send_are_caught():
     assert [w.seen_message(_report(0.9)) for _ in range(2)] == [None, None]
     why = w.seen_message(_report(0.9))
     assert why is not None and "thrust 0.9000" in why and "0.4000-0.4090" in why
+
+
+def _rates_report(r, p, y):
+    from sitl_ctl.link.connection import mavlink
+
+    return mavlink.MAVLink_attitude_target_message(0, 0, [1, 0, 0, 0], r, p, y, 0.7)
+
+
+def test_px4_body_rates_we_did_not_send_are_caught():
+    """PX4's ATTITUDE_TARGET echoes the body rates it was sent (its thrust is not ours)."""
+    from sitl_ctl.link.connection import mavlink
+    from sitl_ctl.runtime.failsafe import ForeignTargetWatch, foreign_control_watch
+
+    w = foreign_control_watch("rates", "px4")
+    assert isinstance(w, ForeignTargetWatch) and w.fields == ForeignTargetWatch.BODY_RATES
+
+    def ours(k):
+        return mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 128, [1, 0, 0, 0], 0.01 * k, -0.02, 0.0, 0.4)
+
+    level = mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 7, [1, 0, 0, 0], 0.0, 0.0, 0.0, 0.5)
+    w.sent_message(level)  # rates ignored (the level hold before engage): nothing to compare
+    assert w.seen_message(_rates_report(0.3, 0.3, 0.3)) is None
+    for k in range(10):
+        w.sent_message(ours(k))
+        assert w.seen_message(_rates_report(0.01 * max(k - 2, 0), -0.02, 0.0)) is None  # ours, behind
+    said = [w.seen_message(_rates_report(0.0, 0.0, 0.5)) for _ in range(3)]
+    assert said[:2] == [None, None] and said[2] is not None
+    assert "body rates (0.000, 0.000, 0.500) rad/s" in said[2] and "(0.090, -0.020, 0.000)" in said[2]
+
+
+def test_every_output_that_the_vehicle_echoes_is_watched():
+    from sitl_ctl.runtime.failsafe import ForeignOverrideWatch, ForeignTargetWatch, foreign_control_watch
+
+    assert isinstance(foreign_control_watch("angles", "ardupilot"), ForeignOverrideWatch)
+    assert isinstance(foreign_control_watch("motors", "ardupilot"), ForeignOverrideWatch)  # RC 9..12
+    assert foreign_control_watch("rates", "ardupilot").fields == ForeignTargetWatch.THRUST
+    assert foreign_control_watch("rates", "px4").fields == ForeignTargetWatch.BODY_RATES
 
 
 def test_a_heartbeat_with_our_identity_is_foreign():

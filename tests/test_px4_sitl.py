@@ -150,6 +150,47 @@ def test_px4_ctrl_c_and_lost_stream_hand_back_to_loiter(px4_airborne, tmp_path):
     assert px4.flight_mode() == "HOLD"
 
 
+def test_px4_a_second_sender_of_rates_ends_the_session(px4_airborne, tmp_path):
+    """A second party (here on PX4's GCS link) sending SET_ATTITUDE_TARGET body rates while
+    we fly OFFBOARD: PX4's ATTITUDE_TARGET shows rates none of ours held; the session
+    releases to LOITER with the reason."""
+    import threading
+
+    from sitl_ctl.link.connection import mavlink, open_link
+
+    px4 = px4_airborne
+    s = _session(px4, tmp_path / "intruder")
+    stop = threading.Event()
+
+    def intruder():  # yaw at 0.5 rad/s, thrust about hover, 100 Hz
+        with open_link(f"udpout:127.0.0.1:{18570 + px4.instance}", source_system=254, source_component=190) as link:
+            while not stop.is_set():
+                link.send(mavlink.MAVLink_set_attitude_target_message(
+                    0, px4.sysid, 1, mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1, 0, 0, 0],
+                    0.0, 0.0, 0.5, 0.5))
+                time.sleep(0.01)
+
+    async def fly():
+        task = asyncio.ensure_future(s.run())
+        while s.ticks < 200 and not task.done():
+            await asyncio.sleep(0.01)
+        th.start()
+        return await task
+
+    th = threading.Thread(target=intruder, daemon=True)
+    try:
+        res = asyncio.run(fly())
+    finally:
+        stop.set()
+        if th.is_alive():
+            th.join(5)
+    print("px4 second sender:", res.end_reason, res.detail)
+    assert res.preflight["watch_streams"] == {"ATTITUDE_TARGET": True}
+    assert res.end_reason == "foreign_control", res.detail
+    assert "body rates" in res.detail and "0.500) rad/s" in res.detail
+    assert res.preflight["released_to"] == "LOITER" and px4.flight_mode() == "HOLD"
+
+
 def test_px4_offboard_loss_is_pxs_own_failsafe(px4_airborne, tmp_path):
     """sitl-ctl killed (SIGKILL: no release at all): after COM_OF_LOSS_T PX4 leaves OFFBOARD
     and flies COM_OBL_RC_ACT; set to 5 (Hold) here, as firmware_notes/px4.md advises."""

@@ -252,10 +252,11 @@ def stream_rates(times: Mapping[str, list]) -> dict[str, float]:
 OPTIONAL_STREAMS = ("ATTITUDE_TARGET",)
 
 
-def watch_streams(cfg, is_ardupilot: bool) -> dict[str, float]:
+def watch_streams(cfg) -> dict[str, float]:
     """Optional streams the foreign-control watch reads (runtime/failsafe.py): ATTITUDE_TARGET
-    for ``rates`` on ArduPilot, whose thrust there is the one it was sent."""
-    if cfg.output == OutputMode.RATES.value and is_ardupilot and not cfg.dry_run:
+    for ``rates``, which echoes what the vehicle was sent (ArduCopter its thrust, PX4 its body
+    rates)."""
+    if cfg.output == OutputMode.RATES.value and not cfg.dry_run:
         return {"ATTITUDE_TARGET": min(cfg.rate_hz, 50.0)}
     return {}
 

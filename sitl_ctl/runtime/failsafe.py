@@ -22,12 +22,14 @@ sender with the GCS system id.
 
 ``ForeignTargetWatch``: while we send SET_ATTITUDE_TARGET (``rates``), ArduCopter's
 ATTITUDE_TARGET reports the collective thrust its attitude controller was given
-(``get_throttle_in``, the SET_ATTITUDE_TARGET thrust as received in GUIDED_NOGPS); a second
-sender's thrust shows there as a value none of ours held.
+(``get_throttle_in``, the SET_ATTITUDE_TARGET thrust as received in GUIDED_NOGPS), and PX4's
+in OFFBOARD the body rates it was given (its vehicle_rates_setpoint); a second sender's
+setpoint shows there as values none of ours held.
 """
 from __future__ import annotations
 
 import math
+import operator
 import threading
 import time
 from collections import deque
@@ -58,8 +60,8 @@ def rc_report_us(msg) -> tuple[int, ...]:
 
 
 def override_values_us(msg) -> list[int]:
-    """RC_CHANNELS_OVERRIDE channels 1..8 as we sent them."""
-    return [int(getattr(msg, f"chan{i}_raw")) for i in range(1, 9)]
+    """RC_CHANNELS_OVERRIDE channels 1..18 as we sent them (motors drive RC 9..12)."""
+    return [int(getattr(msg, f"chan{i}_raw")) for i in range(1, N_RC_REPORTED + 1)]
 
 
 @dataclass
@@ -290,36 +292,46 @@ class ForeignOverrideWatch:
 
 
 class ForeignTargetWatch:
-    """Watch the thrust the vehicle reports in ATTITUDE_TARGET for values we did not send.
+    """Watch what the vehicle reports in ATTITUDE_TARGET for setpoints we did not send.
 
-    The same rules as ``ForeignOverrideWatch``, on one value: armed once a report shows one
-    of our thrusts (or after ``grace_reports`` reports: a sender already there before us);
-    then ``strikes`` of the last ``reports`` reports with a thrust none of our last
-    ``window`` SET_ATTITUDE_TARGETs held (within ``tol``: the float32 on the wire) mean
-    another party is sending setpoints. Our messages with the thrust ignored are not ours
-    to compare (the vehicle then flies its own)."""
+    ``fields``: the ATTITUDE_TARGET fields that echo what SET_ATTITUDE_TARGET gave the vehicle
+    -- ArduCopter's collective thrust (``THRUST``), PX4's body rates in OFFBOARD (``BODY_RATES``).
+    The same rules as ``ForeignOverrideWatch``, on those values: armed once a report shows
+    one of our setpoints (or after ``grace_reports`` reports: a sender already there before
+    us); then ``strikes`` of the last ``reports`` reports with values none of our last
+    ``window`` SET_ATTITUDE_TARGETs held (each field within ``tol``: the float32 on the wire)
+    mean another party is sending setpoints. Our messages that ask the vehicle to ignore a
+    watched field are not ours to compare (the vehicle then flies its own)."""
 
-    def __init__(self, window: int = 25, strikes: int = 3, reports: int = 5, grace_reports: int = 10,
-                 tol: float = 1e-4) -> None:
+    THRUST = ("thrust",)
+    BODY_RATES = ("body_roll_rate", "body_pitch_rate", "body_yaw_rate")
+
+    def __init__(self, fields: Sequence[str] = THRUST, window: int = 25, strikes: int = 3, reports: int = 5,
+                 grace_reports: int = 10, tol: float = 1e-4) -> None:
+        self.fields = tuple(fields)
+        self._get = operator.attrgetter(*self.fields) if len(self.fields) > 1 else (
+            lambda m, _a=operator.attrgetter(self.fields[0]): (_a(m),))
+        self._ignore_mask = sum(_IGNORE_BIT[f] for f in self.fields)
         self.tol = float(tol)
         self.strikes = int(strikes)
-        self._sent: deque[float] = deque(maxlen=int(window))
+        self._sent: deque[tuple[float, ...]] = deque(maxlen=int(window))
         self._armed = False
         self._grace = int(grace_reports)
         self._recent: deque[bool] = deque(maxlen=int(reports))
 
     def sent_message(self, msg) -> None:
-        if msg.get_type() == "SET_ATTITUDE_TARGET" and not msg.type_mask & _THROTTLE_IGNORE:
-            self._sent.append(float(msg.thrust))
+        if msg.get_type() == "SET_ATTITUDE_TARGET" and not msg.type_mask & self._ignore_mask:
+            self._sent.append(tuple(float(v) for v in self._get(msg)))
 
-    def _ours(self, thrust: float) -> bool:
-        return any(abs(s - thrust) <= self.tol for s in self._sent)
+    def _ours(self, values: tuple[float, ...]) -> bool:
+        tol = self.tol
+        return any(all(abs(a - b) <= tol for a, b in zip(s, values)) for s in self._sent)
 
     def seen_message(self, msg) -> str | None:
         if msg.get_type() != "ATTITUDE_TARGET" or not self._sent:
             return None
-        thrust = float(msg.thrust)
-        foreign = not (math.isfinite(thrust) and self._ours(thrust))
+        values = tuple(float(v) for v in self._get(msg))
+        foreign = not (all(math.isfinite(v) for v in values) and self._ours(values))
         if not self._armed:
             self._grace -= 1
             self._armed = not foreign or self._grace <= 0
@@ -327,11 +339,18 @@ class ForeignTargetWatch:
         self._recent.append(foreign)
         if not foreign or sum(self._recent) < self.strikes:
             return None
-        return (f"another party sends attitude targets: the vehicle flies thrust {thrust:.4f}, our last commands "
-                f"held {min(self._sent):.4f}-{max(self._sent):.4f} (a second controller or forged messages)")
+        if self.fields == self.THRUST:
+            s = [v[0] for v in self._sent]
+            return (f"another party sends attitude targets: the vehicle flies thrust {values[0]:.4f}, our last "
+                    f"commands held {min(s):.4f}-{max(s):.4f} (a second controller or forged messages)")
+        last = self._sent[-1]
+        return ("another party sends attitude targets: the vehicle flies body rates ("
+                + ", ".join(f"{v:.3f}" for v in values) + ") rad/s, our last command held ("
+                + ", ".join(f"{v:.3f}" for v in last) + ") (a second controller or forged messages)")
 
 
-_THROTTLE_IGNORE = 64  # ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE (common.xml)
+# ATTITUDE_TARGET_TYPEMASK bits (common.xml): the field a SET_ATTITUDE_TARGET asks to be ignored
+_IGNORE_BIT = {"body_roll_rate": 1, "body_pitch_rate": 2, "body_yaw_rate": 4, "thrust": 64}
 
 
 def same_identity(msg, system_id: int, component_id: int) -> str | None:
@@ -346,9 +365,16 @@ def same_identity(msg, system_id: int, component_id: int) -> str | None:
 
 def foreign_control_watch(output: str, autopilot: str):
     """The watch for a second party on what ``output`` sends, or None where the vehicle
-    reports nothing to compare (motors; PX4, whose ATTITUDE_TARGET is its own setpoint)."""
-    if output == "angles":
+    reports nothing to compare.
+
+    ``angles`` and ``motors`` (ArduPilot) override RC channels -- the sticks, or RC 9..12
+    that outputs 1..4 pass through -- and RC_CHANNELS reports the override applied.
+    ``rates``: ArduCopter's ATTITUDE_TARGET carries the thrust it was given; PX4's, in
+    OFFBOARD, carries the body rates of the newest SET_ATTITUDE_TARGET from any sender (its
+    vehicle_rates_setpoint; its thrust there is a stale attitude setpoint's, not ours)."""
+    if output in ("angles", "motors") and autopilot == "ardupilot":
         return ForeignOverrideWatch()
-    if output == "rates" and autopilot == "ardupilot":
-        return ForeignTargetWatch()
+    if output == "rates":
+        return ForeignTargetWatch(ForeignTargetWatch.THRUST if autopilot == "ardupilot"
+                                  else ForeignTargetWatch.BODY_RATES)
     return None

@@ -455,7 +455,7 @@ class Session:
                                  "passes on only its pilot's sticks (MANUAL_CONTROL)")
         streams = pf.needed_streams(self.cfg, max_hz, self._rc, self._pilot)
         await pf.request_streams(link, streams)
-        optional = pf.watch_streams(self.cfg, info.is_ardupilot)
+        optional = pf.watch_streams(self.cfg)
         if optional:
             accepted = await pf.request_optional_streams(link, optional)
             self.preflight["watch_streams"] = {n: n in accepted for n in optional}
