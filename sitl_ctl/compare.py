@@ -145,12 +145,12 @@ def arm_label(controller: str, preset: str | None) -> str:
 BASELINES: tuple[str, ...] = ("cascade", "se3")  # the non-thesis controllers, at their default presets
 
 
-@dataclass
-class CaseResult:
-    controller: str
-    task: str
-    condition: str
-    duration_s: float
+@dataclass(kw_only=True)
+class RunMetrics:
+    """What one simulated run scored (``fly_and_score`` fills it): the METRICS, whether and
+    where it diverged, an error instead of a run, the wall time, and EXTRA_METRICS in
+    ``extra``. Keyword-only, so a result class puts its own identifying fields first."""
+
     rmse_position_m: float | None = None
     max_tilt_deg: float | None = None
     max_position_error_m: float | None = None
@@ -162,6 +162,21 @@ class CaseResult:
     diverged_reason: str | None = None
     wall_s: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class CaseResult(RunMetrics):
+    """One case of the comparison table and its metrics."""
+
+    controller: str
+    task: str
+    condition: str
+    duration_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The case first, then its metrics (the JSON's key order)."""
+        d = asdict(self)
+        return {**{k: d.pop(k) for k in ("controller", "task", "condition", "duration_s")}, **d}
 
 
 # ---------------------------------------------------------------------------------------
@@ -209,9 +224,8 @@ EXTRA_METRICS: tuple[str, ...] = ("attitude_error_rms_deg", "position_estimate_r
 
 
 def fly_and_score(make_config: Callable[[], Any], out: Any) -> Any:
-    """Simulate ``make_config()`` and write its metrics into ``out`` (an object with the
-    fields of CaseResult's metrics: METRICS, diverged, error, diverged_at_s, diverged_reason,
-    wall_s, extra). A failure, building the config included, is recorded, never raised."""
+    """Simulate ``make_config()`` and write its metrics into ``out`` (a ``RunMetrics``).
+    A failure, building the config included, is recorded, never raised."""
     from sitl_ctl.sim.closed_loop import simulate
 
     t0 = time.perf_counter()
@@ -511,7 +525,7 @@ def compare_cmd(duration_s: float, jobs: int, scheduler: str | None, inline: boo
                                              (condition_label(c, inertia_scale, wind_m_s),
                                               *condition_plant(c, inertia_scale, wind_m_s)))) for c in conds},
             "wall_s": wall,
-            "runs": [asdict(r) for r in results],
+            "runs": [r.to_dict() for r in results],
             "table_markdown": table,
         }
         out.write_json(json.dumps(doc, indent=2))

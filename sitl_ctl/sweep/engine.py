@@ -80,21 +80,10 @@ def sim_config(run: Run):
 
 
 @dataclass
-class RunResult:
+class RunResult(compare.RunMetrics):
     """One row: the run's inputs and compare's metrics (``compare.METRICS`` and the rest)."""
 
     run: Run
-    rmse_position_m: float | None = None
-    max_tilt_deg: float | None = None
-    max_position_error_m: float | None = None
-    final_position_error_m: float | None = None
-    saturation_fraction: float | None = None
-    diverged: bool = False
-    error: str | None = None
-    diverged_at_s: float | None = None
-    diverged_reason: str | None = None
-    wall_s: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def lost(self) -> bool:
