@@ -9,7 +9,7 @@ with its reason. ``sitl_ctl.sweep.plots`` draws the heat-maps from the same resu
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
