@@ -1,9 +1,9 @@
 """The controllers' outputs are bit-identical to the recorded fingerprint (control_fingerprint.py).
 
 The fingerprint was written by the code before the kernels got named interfaces; refactors of
-how the kernels are called must not change a bit. Exact float equality only holds for the
-compiled kernels on the machine and library versions that wrote it, so the test runs only
-with the JIT on.
+how the kernels are called must not change a bit. Exact float equality holds on the machine
+and library versions that wrote it; the kernels interpreted give the same bits
+(tests/test_jit_modes.py), but this file checks the compiled ones, so it runs with the JIT on.
 """
 import numpy as np
 import pytest

@@ -85,12 +85,28 @@ def unit_q(q):
     return np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
 
 
+class FieldRecord(np.record):
+    """np.record for the interpreted kernels: a field is looked up before the scalar's own
+    attributes (np.record tries those first and pays for an exception on every field read;
+    a kernel reads dozens of fields per call). No kernel record has a field named like an
+    attribute of np.void (tests/test_jit_modes.py)."""
+
+    def __getattribute__(self, attr, _vga=np.void.__getattribute__, _item=np.void.__getitem__):
+        if attr in _vga(self, "dtype").fields:
+            return _item(self, attr)  # the field: a scalar, or a view of a sub-array
+        return _vga(self, attr)
+
+
 def record_dtype(fields) -> np.dtype:
     """The structured dtype of a kernel record. Compiled, numba reads fields as attributes;
-    with SITL_CTL_NO_JIT the kernels run in CPython, where only np.record scalars have
-    attribute access, so the dtype is made of np.record there."""
+    interpreted (``sitl_ctl._jit``), only np.record scalars have attribute access in CPython,
+    so the dtype is made of ``FieldRecord`` there."""
     dt = np.dtype(fields)
-    return dt if JIT_ENABLED else np.dtype((np.record, dt))
+    RECORD_DTYPES.append(dt)
+    return dt if JIT_ENABLED else np.dtype((FieldRecord, dt))
+
+
+RECORD_DTYPES: list[np.dtype] = []  # every kernel record's dtype, as defined
 
 
 def thrust_arg(thrust_n: float | None) -> float:

@@ -93,6 +93,14 @@ class Derivatives(str, Enum):
     FILTERED = "filtered"  # numerical, for flight data
 
 
+class OutputMode(str, Enum):
+    """What the session sends the autopilot (runtime/outputs.py encodes each)."""
+
+    ANGLES = "angles"  # RC override of the sticks: the autopilot's attitude loop flies Q_d
+    RATES = "rates"  # SET_ATTITUDE_TARGET body rates and thrust
+    MOTORS = "motors"  # RC override passed through to the ESCs: the App. G PWMs
+
+
 class LoopMode(str, Enum):
     SAMPLED = "sampled"  # the controller at its rate, zero-order hold (every real flight)
     CONTINUOUS = "continuous"  # at every integrator stage, adaptive states with the plant (chapter 4)

@@ -9,11 +9,23 @@ from pathlib import Path
 import click
 
 from sitl_ctl.cli_options import TrajectoryParam, controller_option, trajectory_epilog, trajectory_help
-from sitl_ctl.control.registry import DEFAULT_CONTROLLER
+from sitl_ctl.control.registry import DEFAULT_CONTROLLER, OutputMode
 from sitl_ctl.outpaths import jsonable
-from sitl_ctl.replay.engine import ReplayError, replay_file
-from sitl_ctl.replay.tlog import pymavlink_parse_rate
-from sitl_ctl.runtime.outputs import OutputMode
+
+# Below this size a log is replayed with the kernels interpreted (--jit auto): loading the
+# compiler takes about a second, an interpreted tick about a millisecond, and a fly log holds
+# about 30 kB per second of flight at 100 Hz -- so roughly 8 s of flight or less.
+INTERPRETED_BELOW_BYTES = 256 * 1024
+
+
+def choose_kernels(jit: str, tlog: Path) -> bool:
+    """on / off / auto (by the log's size): whether the kernels run compiled. The same
+    bits either way; only the speed differs."""
+    from sitl_ctl import _jit
+
+    if jit == "auto":
+        return _jit.choose(tlog.stat().st_size >= INTERPRETED_BELOW_BYTES)
+    return _jit.choose(jit == "on")
 
 
 def _progress_line(p: dict) -> None:
@@ -54,8 +66,12 @@ _progress_line.shown = False
               help="Save the replay's run log (.npz, as sitl-ctl fly writes) here.")
 @click.option("--compare-pymavlink", is_flag=True,
               help="Also time pymavlink's own raw parse of the same file and report the ratio.")
+@click.option("--jit", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Run the kernels compiled (on: ~1 s to load numba, then fast) or interpreted (off); auto: "
+                   f"interpreted for a log under {INTERPRETED_BELOW_BYTES // 1024} KiB (about 8 s of flight). "
+                   "The results are the same bits either way.")
 def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rate_hz, ticks, session,
-               plot_dir, json_path, save_path, compare_pymavlink) -> None:
+               plot_dir, json_path, save_path, compare_pymavlink, jit) -> None:
     """Replay TLOG (MAVProxy / sitl-ctl fly format) through the live estimator and controller.
 
     On a `sitl-ctl fly` tlog the replayed commands are compared with the recorded ones (they
@@ -81,6 +97,10 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
     check_file(json_path, "--json")
     check_file(save_path, "--save")
     check_dir(plot_dir, "--plot")
+    compiled = choose_kernels(jit, tlog)
+    from sitl_ctl.replay.engine import ReplayError, replay_file
+    from sitl_ctl.replay.tlog import pymavlink_parse_rate
+
     overrides = {"controller": controller, "gains": gains, "output": output, "estimator": estimator}
     if trajectory is not None:
         overrides.update(trajectory=trajectory.name, trajectory_kw=dict(trajectory.kwargs))
@@ -96,6 +116,7 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
         raw = pymavlink_parse_rate(tlog)
         res["pymavlink"] = raw
         res["ratio_to_pymavlink"] = (res["msgs_per_s"] / raw["msgs_per_s"]) if raw["msgs_per_s"] and res["msgs_per_s"] else None
+    res["kernels"] = "compiled" if compiled else "interpreted"
     out = Report(json_path)
     log = res.pop("_runlog", None)
     att_series = res.pop("_attitude_series", None)
@@ -104,8 +125,8 @@ def replay_cmd(tlog: Path, controller, gains, output, estimator, trajectory, rat
         sys.stderr.write("\n")
     out.echo(f"{tlog}: {res['messages']} messages over {res['log_duration_s']:.1f} s of log, "
              f"replayed in {res['wall_s']:.3f} s ({res['realtime_factor'] or 0:.0f}x real time, "
-             f"{res['msgs_per_s'] or 0:,.0f} msg/s; first tick {res['first_tick_s'] * 1e3:.0f} ms "
-             f"loading compiled kernels)")
+             f"{res['msgs_per_s'] or 0:,.0f} msg/s; kernels {res['kernels']}, first tick "
+             f"{res['first_tick_s'] * 1e3:.0f} ms)")
     out.echo(f"  damage: {res['bad_frames']} bad frames (bad CRC {r['bad_crc']}, resyncs {r['resyncs']}, "
              f"truncated {r['truncated']}, {r['skipped_bytes']} bytes skipped), unknown ids {r['unknown']}")
     # A pause in the recording (a lockstep vehicle waiting for a first-run compile, a link

@@ -31,11 +31,11 @@ from __future__ import annotations
 import math
 import operator
 from dataclasses import dataclass, field
-from enum import Enum
 from typing import Mapping, Sequence
 
 import numpy as np
 
+from sitl_ctl.control.registry import OutputMode  # noqa: F401 (re-exported: the runtime's name for it)
 from sitl_ctl.records import ControlOutput, VehicleState
 
 from sitl_ctl.link import encode
@@ -43,12 +43,6 @@ from sitl_ctl.link.ardupilot import RC_IGNORE, RC_IGNORE_HIGH, RC_RELEASE_HIGH, 
 from sitl_ctl.link.params import COPTER_DEAD_ZONE_US, RC_DEFAULTS, StickCal, rc_channel, rc_map, stick_cal
 
 N_OVERRIDE = encode.N_RC
-
-
-class OutputMode(str, Enum):
-    ANGLES = "angles"
-    RATES = "rates"
-    MOTORS = "motors"
 
 
 class OutputError(ValueError):
