@@ -58,6 +58,7 @@ __all__ = [
     "angle_sticks",
     "angles_override",
     "angles_override_lean",
+    "AnglesEncoder",
     "attitude_target_rates",
     "ATTITUDE_TARGET_RATES_MASK",
     "motors_override",
@@ -264,27 +265,89 @@ def angles_override(target_system: int, target_component: int, q_d, yaw_now_rad:
 def angles_override_lean(target_system: int, target_component: int, q_d, yaw_now_rad: float,
                          yaw_rate_rad_s: float | None, m: StickMap = StickMap()):
     """(``angles_override(...)``, roll_rad, pitch_rad): the message and the tilt it asks for
-    (``lean_sticks``'s last two), computed once -- the per-tick path of the angles mode.
+    (``lean_sticks``'s last two), computed once. ``AnglesEncoder(m)`` does the work; a caller
+    that sends many commands with one StickMap keeps the encoder."""
+    return AnglesEncoder(m).encode(target_system, target_component, q_d, yaw_now_rad, yaw_rate_rad_s)
 
-    The same steps as ``rc_override(angle_sticks(...))``: sticks by ``lean_sticks`` and
-    ``stick_pwm``, then each PWM clamped to 1000..2000 and every other channel "ignore".
+
+class AnglesEncoder:
+    """The angles mode's command for one StickMap, its numbers bound once: the per-tick path.
+
+    ``encode`` takes the same steps as ``rc_override(angle_sticks(...))`` in the same float
+    operations -- ``lean_sticks`` (the thrust axis of Q_d (2.31) in the heading frame,
+    shortened to ANGLE_MAX), ``input_expo_inverse`` for the yaw rate, ``stick_pwm`` per
+    channel (the constants of ``pwm_from_norm`` summed here as it sums them), each PWM
+    clamped to 1000..2000 and every other channel "ignore" -- written out in one function,
+    since the calls and attribute look-ups cost more than the arithmetic.
+    tests/test_pipeline_fast.py holds it to the straightforward code bit for bit.
     StickMap guarantees the throttle channel is none of these, so it stays "ignore".
     """
-    roll_in, pitch_in, roll_rad, pitch_rad = lean_sticks(q_d, yaw_now_rad, m.angle_max_rad)
-    roll_pwm, pitch_pwm = stick_pwm(roll_in, m.roll), stick_pwm(pitch_in, m.pitch)
-    if yaw_rate_rad_s is not None:
-        _check_finite("yaw rate", yaw_rate_rad_s)
-        yaw_pwm = stick_pwm(input_expo_inverse(yaw_rate_rad_s / m.yaw_rate_max_rad_s, m.yaw_expo), m.yaw)
-    fields = _IGNORE_FIELDS.copy()
-    # an int PWM inside 1000..2000 is its own field (_pwm_field would clamp and round it to itself)
-    ch = _channel_ok(m.roll_channel)
-    fields[ch - 1] = roll_pwm if (type(roll_pwm) is int and 1000 <= roll_pwm <= 2000) else _pwm_field(ch, roll_pwm)
-    ch = _channel_ok(m.pitch_channel)
-    fields[ch - 1] = pitch_pwm if (type(pitch_pwm) is int and 1000 <= pitch_pwm <= 2000) else _pwm_field(ch, pitch_pwm)
-    if yaw_rate_rad_s is not None:
-        ch = _channel_ok(m.yaw_channel)
-        fields[ch - 1] = yaw_pwm if (type(yaw_pwm) is int and 1000 <= yaw_pwm <= 2000) else _pwm_field(ch, yaw_pwm)
-    return _rc_message(int(target_system), int(target_component), fields), roll_rad, pitch_rad
+
+    __slots__ = ("stick_map", "_a", "_lim", "_rate_max", "_expo", "_chans", "_cals")
+
+    def __init__(self, m: StickMap = StickMap()) -> None:
+        self.stick_map = m
+        self._a = min(float(m.angle_max_rad), math.radians(85.0))  # rc_input_to_roll_pitch's cap
+        self._lim = math.tan(self._a)
+        self._rate_max = m.yaw_rate_max_rad_s
+        self._expo = m.yaw_expo
+        self._chans = tuple(_channel_ok(c) - 1 for c in (m.roll_channel, m.pitch_channel, m.yaw_channel))
+        # per stick (roll, pitch, yaw): reversed, pwm_from_norm's sums for u > 0 and u < 0, trim
+        self._cals = tuple((bool(c.reversed), c.trim_us + c.dz_us, c.max_us - c.trim_us - c.dz_us,
+                            c.trim_us - c.dz_us, c.trim_us - c.dz_us - c.min_us, c.trim_us)
+                           for c in (m.roll, m.pitch, m.yaw))
+
+    def encode(self, target_system: int, target_component: int, q_d, yaw_now_rad: float,
+               yaw_rate_rad_s: float | None):
+        """(RC_CHANNELS_OVERRIDE, roll_rad, pitch_rad); CommandError on anything non-finite."""
+        isfinite = math.isfinite
+        # -- _axis_in_heading_frame: z = R(Q_d)^T e3 (2.31), h = Rz(-yaw) z
+        w, x, y, z = (q_d.tolist() if isinstance(q_d, np.ndarray) and q_d.dtype.kind == "f"
+                      else (float(c) for c in q_d))
+        if not (isfinite(w) and isfinite(x) and isfinite(y) and isfinite(z) and isfinite(yaw_now_rad)):
+            _check_finite("q_d", w, x, y, z)
+            _check_finite("yaw", yaw_now_rad)
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if n < 1e-6:
+            raise CommandError("q_d has zero norm")
+        w, x, y, z = w / n, x / n, y / n, z / n
+        bx = 2.0 * (x * z + w * y)
+        by = 2.0 * (y * z - w * x)
+        zz = 1.0 - 2.0 * (x * x + y * y)
+        c, s = math.cos(yaw_now_rad), math.sin(yaw_now_rad)
+        zx, zy = c * bx + s * by, -s * bx + c * by
+        # -- lean_sticks: t = -z_h[:2] / z_h[2], |t| <= tan(A), inverted through rc_input_to_roll_pitch
+        a, lim = self._a, self._lim
+        if zz <= 1e-9:
+            h = math.hypot(zx, zy)
+            tx, ty = (-zx / h * lim, -zy / h * lim) if h > 0.0 else (0.0, 0.0)
+        else:
+            tx, ty = -zx / zz, -zy / zz
+            h = math.hypot(tx, ty)
+            if h > lim:
+                tx, ty = tx * lim / h, ty * lim / h
+        pitch = -math.atan(tx)
+        roll = math.atan(math.cos(pitch) * ty)
+        sticks = [math.atan(ty) / a, -math.atan(tx) / a]
+        if yaw_rate_rad_s is not None:
+            _check_finite("yaw rate", yaw_rate_rad_s)
+            # input_expo_inverse (ardupilot.py)
+            yv = min(1.0, max(-1.0, yaw_rate_rad_s / self._rate_max))
+            e = self._expo
+            if e < 0.95:
+                d = (1.0 - e) + e * abs(yv)
+                yv = yv / d if d > 0.0 else 0.0
+            sticks.append(yv)
+        fields = _IGNORE_FIELDS.copy()
+        for u, ch, (rev, up0, up1, dn0, dn1, trim) in zip(sticks, self._chans, self._cals):
+            # stick_pwm: pwm_from_norm (ardupilot.py), rounded
+            u = min(1.0, max(-1.0, u))
+            if rev:
+                u = -u
+            pwm = int(round(up0 + u * up1 if u > 0.0 else dn0 + u * dn1 if u < 0.0 else trim))
+            # an int PWM inside 1000..2000 is its own field (_pwm_field would clamp and round it to itself)
+            fields[ch] = pwm if 1000 <= pwm <= 2000 else _pwm_field(ch + 1, pwm)
+        return _rc_message(int(target_system), int(target_component), fields), roll, pitch
 
 
 # Ignore the attitude quaternion; use the three body rates and the thrust.

@@ -336,13 +336,13 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
     # log is kept (it is logged, not used); everything else is CRC-checked and counted only.
     # ecf: our attitude judged against the autopilot's and SIMSTATE (replay/accuracy.py)
     ecf = (dict(overrides or {}).get("estimator") or (cfg_d or {}).get("estimator")) == "ecf"
-    types = consumed | ({"ATTITUDE", "ATTITUDE_QUATERNION"} if keep_log else set()) | \
+    read_by_replay = ({"ATTITUDE", "ATTITUDE_QUATERNION"} if keep_log else set()) | \
         (derive.sources if derive is not None else set()) | (set(JUDGED_TYPES) if ecf else set())
-    reader = TlogReader(data, types=sorted(types), gap_s=gap_s, clock_jump_s=clock_jump_s)
+    types = consumed | read_by_replay
     cfg_all = dict(cfg_d or {})
     autopilot = None
     if cfg_d is None:
-        ids = detect_vehicle(reader.buf, autopilot=True)
+        ids = detect_vehicle(data, autopilot=True)
         if ids is not None:
             cfg_all.setdefault("target_system", ids[0])
             cfg_all.setdefault("target_component", ids[1])
@@ -364,6 +364,11 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
         raise
     except Exception as exc:
         raise ReplayError(f"cannot build the pipeline: {exc}") from None
+    # What the pipeline drops unread is only counted and timed (a vehicle message all the
+    # same): its header is read, its payload not decoded -- unless something else reads it.
+    header_only = pipeline.dropped_types() - set(COMMAND_TYPES) - read_by_replay
+    reader = TlogReader(data, types=sorted(types), gap_s=gap_s, clock_jump_s=clock_jump_s,
+                        header_only=sorted(header_only))
 
     from sitl_ctl.link.connection import mavlink
 

@@ -190,6 +190,47 @@ class _Decoder:
         return m
 
 
+class FrameHeader:
+    """A frame read without its payload: its type and header fields, nothing decoded.
+
+    ``TlogReader(header_only=...)`` yields these for the types a consumer only counts and
+    times (a replay's pipeline drops every IMU message but the one it reads): it answers
+    what the replay asks of any message (``get_type``, ``get_srcSystem``, ``_header``) and
+    costs a tenth of a decoded message.
+    """
+
+    __slots__ = ("_type", "msgId", "seq", "srcSystem", "srcComponent")
+
+    def __init__(self, name: str, msgid: int, seq: int, src_system: int, src_component: int) -> None:
+        self._type = name
+        self.msgId = msgid
+        self.seq = seq
+        self.srcSystem = src_system
+        self.srcComponent = src_component
+
+    @property
+    def _header(self) -> "FrameHeader":  # the fields a pymavlink message keeps in its header
+        return self
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_msgId(self) -> int:
+        return self.msgId
+
+    def get_seq(self) -> int:
+        return self.seq
+
+    def get_srcSystem(self) -> int:
+        return self.srcSystem
+
+    def get_srcComponent(self) -> int:
+        return self.srcComponent
+
+    def __repr__(self) -> str:
+        return f"FrameHeader({self._type}, sys={self.srcSystem}, comp={self.srcComponent})"
+
+
 def _formats(fmt: str) -> list[str]:
     """Split a struct format ('<QfffB16s') into its items, for the string-field check."""
     out, num = [], ""
@@ -217,11 +258,13 @@ class TlogReader:
 
     ``types``: message names to decode (others are CRC-checked, counted and skipped, which
     is what makes a selective replay fast); None decodes every known message.
+    ``header_only``: message names yielded as a ``FrameHeader`` (type and header, no
+    payload decoded) in their place in the stream, whether or not ``types`` names them.
     """
 
     def __init__(self, path: str | Path | bytes, *, dialect=None, types: Iterable[str] | None = None,
                  gap_s: float = 0.5, clock_jump_s: float = 60.0, back_tolerance_s: float = 0.1,
-                 engine: str = "auto") -> None:
+                 engine: str = "auto", header_only: Iterable[str] = ()) -> None:
         if isinstance(path, (bytes, bytearray, memoryview)):
             self.buf = bytes(path)
             self.path = None
@@ -238,6 +281,14 @@ class TlogReader:
             if unknown:
                 raise ValueError(f"unknown MAVLink message name(s): {', '.join(unknown)}")
             self._want = {by_name[n] for n in types}
+        header_only = set(header_only)
+        if header_only:
+            by_name = {cls.msgname: mid for mid, cls in self.dialect.mavlink_map.items()}
+            unknown = sorted(header_only - set(by_name))
+            if unknown:
+                raise ValueError(f"unknown MAVLink message name(s): {', '.join(unknown)}")
+        self._bare = frozenset(by_name[n] for n in header_only) if header_only else frozenset()
+        self._want |= self._bare
         self.gap_s = float(gap_s)
         self.clock_jump_s = float(clock_jump_s)
         self.back_tolerance_s = float(back_tolerance_s)
@@ -247,6 +298,11 @@ class TlogReader:
         self.stats = TlogStats(bytes=len(self.buf))
         self.position = 0  # bytes of the file read so far (for progress reports)
         self._names = {mid: cls.msgname for mid, cls in self.dialect.mavlink_map.items()}
+
+    def _header_of(self, buf, start: int, hdr: int, msgid: int) -> FrameHeader:
+        """The ``FrameHeader`` of the frame whose header starts at buf[start]."""
+        o = 4 if hdr == HEADER_V2 else 2  # seq, sysid, compid follow
+        return FrameHeader(self._names[msgid], msgid, buf[start + o], buf[start + o + 1], buf[start + o + 2])
 
     # -- frame scanning -------------------------------------------------------------------
 
@@ -332,6 +388,7 @@ class TlogReader:
         cap = 4096
         o = [np.zeros(cap, dtype=np.int64) for _ in range(7)]
         dec = self._dec.decode
+        header_of, bare = self._header_of, self._bare
         raw_buf = self.buf
         try:
             while state[_S_DONE] == 0:
@@ -340,7 +397,9 @@ class TlogReader:
                 if k:
                     starts, ends, hdrs, plens, sigs, ts, ids = (a[:k].tolist() for a in o)
                     for j in range(k):
-                        yield ts[j] / 1e6, dec(raw_buf, starts[j], ends[j], hdrs[j], plens[j], sigs[j], ids[j])
+                        mid = ids[j]
+                        yield ts[j] / 1e6, (header_of(raw_buf, starts[j], hdrs[j], mid) if mid in bare else
+                                            dec(raw_buf, starts[j], ends[j], hdrs[j], plens[j], sigs[j], mid))
                 elif state[_S_DONE] == 0 and state[_S_I] >= len(raw_buf):
                     break
         finally:
@@ -488,12 +547,13 @@ class TlogReader:
                 self.position = end
                 if msgid < 65536:
                     counts[msgid] += 1
-                    if want[msgid]:
-                        yield t_us / 1e6, dec(buf, s, end, hdr, plen, sig)
+                    wanted = want[msgid]
                 else:
                     st.by_type[self._names[msgid]] = st.by_type.get(self._names[msgid], 0) + 1
-                    if msgid in self._want:
-                        yield t_us / 1e6, dec(buf, s, end, hdr, plen, sig)
+                    wanted = msgid in self._want
+                if wanted:
+                    yield t_us / 1e6, (self._header_of(buf, s, hdr, msgid) if msgid in self._bare else
+                                       dec(buf, s, end, hdr, plen, sig))
                 i = end
         finally:
             st.frames += frames

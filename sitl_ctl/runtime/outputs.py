@@ -155,18 +155,26 @@ def euler_yaw_rate(omega_rad_s: np.ndarray, phi: float, theta: float) -> float:
 
 
 def angles_command(out: ControlOutput, state: VehicleState, cfg: AnglesSettings, target_system: int = 1,
-                   target_component: int = 1, stick_map: encode.StickMap | None = None):
+                   target_component: int = 1, stick_map: encode.StickMap | None = None,
+                   encoder: encode.AnglesEncoder | None = None):
     """RC_CHANNELS_OVERRIDE for the angles mode (``encode.angles_override``), plus what was
     asked (for the log). The throttle channel stays 65535: the pilot keeps the throttle.
 
-    ``stick_map`` is ``cfg.stick_map`` when the caller has it already (the pipeline builds
-    it once per settings rather than once per tick)."""
-    phi, theta, psi = euler_of(state.q)
-    m = cfg.stick_map if stick_map is None else stick_map
-    yaw_rate = euler_yaw_rate(out.omega_cmd_rad_s, phi, theta)
+    ``encoder`` (an ``encode.AnglesEncoder`` of ``cfg.stick_map``) or ``stick_map`` when the
+    caller has it already (the pipeline builds it once per settings rather than once per
+    tick). (phi, theta, psi) of (2.29) and the yaw rate are ``euler_of`` and
+    ``euler_yaw_rate``, written out."""
+    q0, q1, q2, q3 = _floats(state.q)
+    phi = math.atan2(2.0 * (q0 * q1 + q2 * q3), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
+    theta = math.asin(max(-1.0, min(1.0, 2.0 * (q0 * q2 - q3 * q1))))
+    psi = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
+    _, wq, wr = _floats(out.omega_cmd_rad_s)
+    yaw_rate = (wq * math.sin(phi) + wr * math.cos(phi)) / max(math.cos(theta), 1e-3)
+    if encoder is None:
+        encoder = encode.AnglesEncoder(cfg.stick_map if stick_map is None else stick_map)
     # one lean_sticks: the message and the tilt it asks for (q_d and psi checked first)
-    msg, roll, pitch = encode.angles_override_lean(target_system, target_component, out.q_d, psi,
-                                                   yaw_rate if cfg.yaw_control else None, m)
+    msg, roll, pitch = encoder.encode(target_system, target_component, out.q_d, psi,
+                                      yaw_rate if cfg.yaw_control else None)
     return msg, {"cmd.roll_rad": roll, "cmd.pitch_rad": pitch, "cmd.yaw_rate_rad_s": yaw_rate}
 
 

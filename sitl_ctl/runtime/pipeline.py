@@ -376,7 +376,8 @@ class Pipeline:
                               target_component=(self.config.target_component if target_component is None
                                                 else int(target_component)))
         self.angles = AnglesSettings.from_params(vp) if self.mode is OutputMode.ANGLES else None
-        self._stick_map = self.angles.stick_map if self.angles is not None else None
+        self._angles_encoder = (out_mod.encode.AnglesEncoder(self.angles.stick_map) if self.angles is not None
+                                else None)
         self.rates = RatesSettings.from_params(vp) if self.mode is OutputMode.RATES else None
         # motors: the passthrough map is known once SERVOn_FUNCTION is read (preflight)
         has_servo = all(f"SERVO{i}_FUNCTION" in vp for i in range(1, 5))
@@ -468,6 +469,14 @@ class Pipeline:
                 est.on_gps(r)
             elif isinstance(r, RcSample):
                 self.rc = r
+
+    def dropped_types(self) -> frozenset[str]:
+        """Message types ``on_message`` drops unread, whatever they hold: the IMU messages
+        other than the one the estimator reads, once that one is fixed. (A replay reads
+        only their headers: ``TlogReader(header_only=...)``.)"""
+        if self._imu_type is None:
+            return frozenset()
+        return frozenset(IMU_TYPES) - {self._imu_type}
 
     @property
     def imu_type(self) -> str | None:
@@ -582,7 +591,7 @@ class Pipeline:
         mode = self.mode
         try:
             if mode is OutputMode.ANGLES:
-                msg, extra = out_mod.angles_command(out, state, self.angles, ts, tc, self._stick_map)
+                msg, extra = out_mod.angles_command(out, state, self.angles, ts, tc, encoder=self._angles_encoder)
             elif mode is OutputMode.RATES:
                 if thrust_frac is None and not math.isfinite(self.pilot_throttle_us()):
                     raise TickError("rates output with --altitude pilot needs the pilot's throttle (RC_CHANNELS) "
