@@ -41,6 +41,7 @@ from sitl_ctl.records import ReferenceSample
 __all__ = [
     "ReferenceError",
     "ReferenceKind",
+    "TableReference",
     "Hover",
     "SmoothStep",
     "Circle",
@@ -324,7 +325,20 @@ def _vec(name: str, value, n: int) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 
 
-class Hover:
+class TableReference:
+    """A reference whose kernel returns its table: row k = d^k/dt^k of (P_d, psi_d), k = 0..4.
+
+    ``table(t)`` is that (5, 4) array, a new one per call; ``sample(t)`` the ReferenceSample
+    of it (the position part a view of the table)."""
+
+    def table(self, t_s: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def sample(self, t_s: float) -> ReferenceSample:
+        return _sample_from(t_s, self.table(t_s))
+
+
+class Hover(TableReference):
     """Hold ``p_ned_m`` at heading ``yaw_rad``; every derivative is zero."""
 
     kind = "hover"
@@ -334,14 +348,14 @@ class Hover:
         self.yaw_rad = _finite("yaw_rad", yaw_rad)
         self.nominal_duration_s = 10.0
 
-    def sample(self, t_s: float) -> ReferenceSample:
-        return _sample_from(t_s, _hover_kernel(self.p_ned_m, self.yaw_rad))
+    def table(self, t_s: float) -> np.ndarray:
+        return _hover_kernel(self.p_ned_m, self.yaw_rad)
 
     def __repr__(self) -> str:
         return f"Hover(p_ned_m={self.p_ned_m.tolist()}, yaw_rad={self.yaw_rad})"
 
 
-class SmoothStep:
+class SmoothStep(TableReference):
     """From ``start_ned_m`` to ``end_ned_m`` over [t_start_s, t_start_s + duration_s].
 
     P_d = P0 + (P1 - P0) B((t - t0)/T) with the 9th-order blend B (module docstring), so
@@ -362,16 +376,16 @@ class SmoothStep:
         self._dp = self.end_ned_m - self.start_ned_m
         self.nominal_duration_s = max(self.t_start_s, 0.0) + self.duration_s + 5.0
 
-    def sample(self, t_s: float) -> ReferenceSample:
-        return _sample_from(t_s, _step_kernel(float(t_s), self.t_start_s, self.duration_s, self.start_ned_m, self._dp,
-                                              self.yaw_start_rad, self.yaw_end_rad - self.yaw_start_rad))
+    def table(self, t_s: float) -> np.ndarray:
+        return _step_kernel(float(t_s), self.t_start_s, self.duration_s, self.start_ned_m, self._dp,
+                            self.yaw_start_rad, self.yaw_end_rad - self.yaw_start_rad)
 
     def __repr__(self) -> str:
         return (f"SmoothStep(start_ned_m={self.start_ned_m.tolist()}, end_ned_m={self.end_ned_m.tolist()}, "
                 f"t_start_s={self.t_start_s}, duration_s={self.duration_s})")
 
 
-class Circle:
+class Circle(TableReference):
     """A horizontal circle at ``altitude_m`` (z = -altitude), radius R, angular speed omega.
 
     x = c_N + R cos(phi + phi0), y = c_E + R sin(phi + phi0); omega > 0 turns N -> E
@@ -405,16 +419,16 @@ class Circle:
         # one lap at full speed after the spin-up (which covers half the spin-up time's angle)
         self.nominal_duration_s = self.spin_up_s + 2.0 * math.pi / abs(self.omega_rad_s)
 
-    def sample(self, t_s: float) -> ReferenceSample:
-        return _sample_from(t_s, _circle_kernel(float(t_s), self.center_ned_m, self.radius_m, self.omega_rad_s,
-                                                self.spin_up_s, self.phase0_rad, self.yaw_rad, self.heading == "tangent"))
+    def table(self, t_s: float) -> np.ndarray:
+        return _circle_kernel(float(t_s), self.center_ned_m, self.radius_m, self.omega_rad_s,
+                              self.spin_up_s, self.phase0_rad, self.yaw_rad, self.heading == "tangent")
 
     def __repr__(self) -> str:
         return (f"Circle(radius_m={self.radius_m}, omega_rad_s={self.omega_rad_s}, altitude_m={self.altitude_m}, "
                 f"center_ned_m={self.center_ned_m.tolist()}, spin_up_s={self.spin_up_s}, heading={self.heading!r})")
 
 
-class Figure8:
+class Figure8(TableReference):
     """Horizontal figure-8, Lissajous 1:2: x = c_N + A sin(phi), y = c_E + B sin(2 phi).
 
     One figure per 2 pi / omega at full speed; starts at the centre (default N = E = 0, the
@@ -437,9 +451,9 @@ class Figure8:
         self.yaw_rad = _finite("yaw_rad", yaw_rad)
         self.nominal_duration_s = self.spin_up_s + 2.0 * math.pi / abs(self.omega_rad_s)
 
-    def sample(self, t_s: float) -> ReferenceSample:
-        return _sample_from(t_s, _figure8_kernel(float(t_s), self.center_ned_m, self.amp_x_m, self.amp_y_m,
-                                                 self.omega_rad_s, self.spin_up_s, self.yaw_rad))
+    def table(self, t_s: float) -> np.ndarray:
+        return _figure8_kernel(float(t_s), self.center_ned_m, self.amp_x_m, self.amp_y_m,
+                               self.omega_rad_s, self.spin_up_s, self.yaw_rad)
 
     def __repr__(self) -> str:
         return (f"Figure8(amp_x_m={self.amp_x_m}, amp_y_m={self.amp_y_m}, omega_rad_s={self.omega_rad_s}, "
@@ -495,7 +509,7 @@ def min_crackle_coeffs(points: np.ndarray, durations: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(sol.reshape(m, 10, points.shape[1]))
 
 
-class Waypoints:
+class Waypoints(TableReference):
     """A path through ``points_ned_m`` (N >= 2) on a minimum-crackle spline (module docstring).
 
     Segment durations are ``durations_s`` (N - 1 positive numbers) or, when not given, the
@@ -548,8 +562,8 @@ class Waypoints:
         self._coeffs = min_crackle_coeffs(np.column_stack([pts, yaws]), dur)
         self.nominal_duration_s = float(self.knots_s[-1]) + 3.0
 
-    def sample(self, t_s: float) -> ReferenceSample:
-        return _sample_from(t_s, _pp_kernel(float(t_s), self.knots_s, self._coeffs))
+    def table(self, t_s: float) -> np.ndarray:
+        return _pp_kernel(float(t_s), self.knots_s, self._coeffs)
 
     def __repr__(self) -> str:
         return f"Waypoints(points_ned_m={self.points_ned_m.tolist()}, durations_s={self.durations_s.tolist()})"

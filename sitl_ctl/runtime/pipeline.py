@@ -179,6 +179,7 @@ class AutopilotEstimator:
         self.att: AttitudeSample | None = None
         self.pos: LocalPositionSample | None = None
         self.imu: ImuSample | None = None
+        self._unit_q: tuple = (None, None)  # (attitude sample, its unit Q): once per sample
 
     def on_attitude(self, s: AttitudeSample) -> None:
         self.att = s
@@ -203,9 +204,12 @@ class AutopilotEstimator:
         if not self.ready:
             raise TickError("no attitude or local position yet")
         att, pos, imu = self.att, self.pos, self.imu
-        q = att.q
-        # |Q| as np.linalg.norm computes it for a 1-D float vector, sqrt(q . q): the same float
-        q = q / max(math.sqrt(float(q.dot(q))), 1e-12)
+        of, q = self._unit_q
+        if of is not att:  # a new sample (ticks outnumber attitude messages)
+            q = att.q
+            # |Q| as np.linalg.norm computes it for a 1-D float vector, sqrt(q . q): the same float
+            q = q / max(math.sqrt(float(q.dot(q))), 1e-12)
+            self._unit_q = (att, q)
         omega = imu.gyro_rad_s if (imu is not None and imu.t_s >= att.t_s) else att.omega_rad_s
         return VehicleState(t_s, pos.p_ned_m, pos.v_ned_m_s, q, omega,
                             {"attitude": t_s - att.t_s, "local_position": t_s - pos.t_s})
@@ -231,16 +235,26 @@ class AnchoredReference:
     """
 
     def __init__(self, base, p0_ned_m: np.ndarray, yaw0_rad: float, t0_s: float) -> None:
+        from sitl_ctl.control.reference import TableReference
+
         self.base = base
         s0 = base.sample(0.0)
         self._dp = np.asarray(p0_ned_m, dtype=float) - s0.p
         self._dyaw = float(yaw0_rad) - float(s0.yaw_rad)
         self.t0_s = float(t0_s)
+        # a reference sampled from its kernel's table: shifted there, one ReferenceSample a tick
+        self._table = base.table if type(base).sample is TableReference.sample else None
 
     def sample(self, t_s: float) -> ReferenceSample:
-        s = self.base.sample(float(t_s) - self.t0_s)
-        return ReferenceSample(float(t_s), s.p + self._dp, s.v, s.a, s.j, s.s,
-                               float(s.yaw_rad) + self._dyaw, s.yaw_rate_rad_s, s.yaw_acc_rad_s2)
+        t = float(t_s)
+        table = self._table
+        if table is None:
+            s = self.base.sample(t - self.t0_s)
+            return ReferenceSample(t, s.p + self._dp, s.v, s.a, s.j, s.s,
+                                   float(s.yaw_rad) + self._dyaw, s.yaw_rate_rad_s, s.yaw_acc_rad_s2)
+        d = table(t - self.t0_s)  # = base.sample's numbers, as reference._sample_from reads them
+        return ReferenceSample(t, d[0, :3] + self._dp, d[1, :3], d[2, :3], d[3, :3], d[4, :3],
+                               float(d[0, 3]) + self._dyaw, float(d[1, 3]), float(d[2, 3]))
 
 
 # ---------------------------------------------------------------------------------------
