@@ -103,6 +103,57 @@ def test_angles_override_bytes_equal_the_constructor_over_random_commands():
         pk.same(encode.angles_override(ts, tc, q_d, yaw, yaw_rate, m), _ref_angles(ts, tc, q_d, yaw, yaw_rate, m))
 
 
+def test_compiled_angles_encoder_equals_the_python_one_bit_for_bit():
+    """``_k_angles`` (numba) against ``AnglesEncoder._encode`` (Python) on the same inputs:
+    the same message and tilt; the compiled path taken inside ANGLE_MAX, the Python one past
+    it, at its edge, and for what must be refused."""
+    from sitl_ctl._jit import JIT_ENABLED
+
+    rng = np.random.default_rng(61)
+    pk = _Packers()
+    maps = [encode.StickMap()] + [_random_stick_map(rng) for _ in range(30)]
+    taken = {True: 0, False: 0}
+    for k in range(20000):
+        m = maps[k % len(maps)]
+        fast, plain = encode.AnglesEncoder(m), encode.AnglesEncoder(m, compiled=False)
+        yaw = float(rng.uniform(-7.0, 7.0))
+        if k % 4 == 0:  # a tilt within a few ulp of ANGLE_MAX, in the heading frame
+            a = min(m.angle_max_rad, math.radians(85.0))
+            d = float(rng.uniform(-math.pi, math.pi))
+            tilt = math.atan(math.tan(a) * (1.0 + float(rng.choice([-1e-9, -1e-12, -1e-15, 0.0, 1e-15, 1e-12]))))
+            q_d = euler_to_q(0.0, 0.0, yaw + d)
+            q_d = np.asarray(encode_tilt(q_d, tilt, d, yaw), dtype=float)
+        else:
+            q_d = euler_to_q(*(rng.normal(0.0, 0.5, 2) * (k % 7 != 0)), float(rng.uniform(-4, 4)))
+        if k % 11 == 0:
+            q_d = q_d * float(rng.uniform(0.5, 2.0))
+        yaw_rate = None if k % 5 == 0 else float(rng.normal(0.0, 3.0))
+        ok = encode._k_angles(q_d, yaw, 0.0 if yaw_rate is None else yaw_rate, yaw_rate is not None, fast._P)[0]
+        taken[bool(ok)] += 1
+        ours, roll, pitch = fast.encode(1, 1, q_d, yaw, yaw_rate)
+        ref, roll_p, pitch_p = plain.encode(1, 1, q_d, yaw, yaw_rate)
+        pk.same(ours, ref)
+        assert (roll, pitch) == (roll_p, pitch_p)
+    assert fast.compiled == JIT_ENABLED
+    assert taken[True] > 5000 and taken[False] > 3000
+    for bad in ([math.nan, 0, 0, 0], [0.0, 0.0, 0.0, 0.0]):  # the Python path refuses them
+        with pytest.raises(encode.CommandError):
+            encode.AnglesEncoder().encode(1, 1, np.array(bad, dtype=float), 0.0, 0.1)
+    huge = np.array([1e300, 1e300, 0.0, 0.0])  # |Q_d| overflows: the Python path's numbers
+    ours, ref = encode.AnglesEncoder().encode(1, 1, huge, 0.0, 0.1), encode.AnglesEncoder(compiled=False).encode(
+        1, 1, huge, 0.0, 0.1)
+    pk.same(ours[0], ref[0])
+    assert ours[1:] == ref[1:]
+
+
+def encode_tilt(q_heading, tilt, direction, yaw):
+    """Q_d tilted by ``tilt`` towards ``direction`` (rad, from the heading ``yaw``)."""
+    from sitl_ctl.frames import q_from_axis_angle, qmul
+
+    axis = np.array([-math.sin(yaw + direction), math.cos(yaw + direction), 0.0])
+    return qmul(q_from_axis_angle(axis, tilt), euler_to_q(0.0, 0.0, yaw))
+
+
 def test_rates_and_motors_bytes_equal_the_constructor_over_random_commands():
     rng = np.random.default_rng(7)
     pk = _Packers()

@@ -32,6 +32,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from sitl_ctl._jit import JIT_ENABLED, jit
 from sitl_ctl.link.ardupilot import (
     RC_IGNORE,
     RC_IGNORE_HIGH,
@@ -270,6 +271,75 @@ def angles_override_lean(target_system: int, target_component: int, q_d, yaw_now
     return AnglesEncoder(m).encode(target_system, target_component, q_d, yaw_now_rad, yaw_rate_rad_s)
 
 
+# The compiled angles encoder takes only inputs whose every intermediate is finite and far
+# from overflow; anything else (and a tilt at or past ANGLE_MAX) goes the Python way.
+_K_INPUT_MAX = 1.0e3
+# |t|^2 below lim^2 (1 - this) is inside ANGLE_MAX whatever the last bit of math.hypot
+# (CPython's own algorithm, within 1 ulp; numba's is the C library's): no shortening.
+_K_CLIP_MARGIN = 1.0e-9
+
+
+@jit
+def _k_angles(q_d, yaw_now, yaw_rate, has_yaw, P):
+    """AnglesEncoder's sticks, compiled: (ok, roll_rad, pitch_rad, pwm_roll, pwm_pitch, pwm_yaw).
+
+    ok = False leaves the command to ``AnglesEncoder._encode`` (the same steps in Python,
+    which also raises CommandError): an input outside _K_INPUT_MAX, |Q_d| < 1e-6, or a tilt
+    that ANGLE_MAX shortens. P = [A, tan(A), yaw rate max, yaw expo, then per stick (roll,
+    pitch, yaw) reversed, trim + dz, max - trim - dz, trim - dz, trim - dz - min, trim].
+    """
+    big = _K_INPUT_MAX
+    w, x, y, z = q_d[0], q_d[1], q_d[2], q_d[3]
+    if not (abs(w) <= big and abs(x) <= big and abs(y) <= big and abs(z) <= big and abs(yaw_now) <= big
+            and abs(yaw_rate) <= big):  # (NaN fails every comparison)
+        return False, 0.0, 0.0, 0, 0, 0
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if n < 1e-6:
+        return False, 0.0, 0.0, 0, 0, 0
+    w, x, y, z = w / n, x / n, y / n, z / n
+    # Q_d's body z axis, z = R(Q_d)^T e3 (2.31), in the heading frame: h = Rz(-yaw) z
+    bx = 2.0 * (x * z + w * y)
+    by = 2.0 * (y * z - w * x)
+    zz = 1.0 - 2.0 * (x * x + y * y)
+    c, s = math.cos(yaw_now), math.sin(yaw_now)
+    zx, zy = c * bx + s * by, -s * bx + c * by
+    a, lim = P[0], P[1]
+    if zz <= 1e-9:
+        return False, 0.0, 0.0, 0, 0, 0
+    tx, ty = -zx / zz, -zy / zz
+    if not tx * tx + ty * ty < lim * lim * (1.0 - _K_CLIP_MARGIN):
+        return False, 0.0, 0.0, 0, 0, 0
+    # rc_input_to_roll_pitch inverted (lean_sticks)
+    pitch = -math.atan(tx)
+    roll = math.atan(math.cos(pitch) * ty)
+    u_roll, u_pitch = math.atan(ty) / a, -math.atan(tx) / a
+    u_yaw = 0.0
+    if has_yaw:  # input_expo_inverse (ardupilot.py)
+        u_yaw = min(1.0, max(-1.0, yaw_rate / P[2]))
+        e = P[3]
+        if e < 0.95:
+            d = (1.0 - e) + e * abs(u_yaw)
+            u_yaw = u_yaw / d if d > 0.0 else 0.0
+    return (True, roll, pitch, _k_stick_pwm(u_roll, P, 4), _k_stick_pwm(u_pitch, P, 10),
+            _k_stick_pwm(u_yaw, P, 16))
+
+
+@jit
+def _k_stick_pwm(u, P, o):
+    """stick_pwm with the stick's numbers at P[o:o + 6]: pwm_from_norm (ardupilot.py), rounded
+    half to even as round() rounds, then clamped to 1000..2000 as _pwm_field clamps."""
+    u = min(1.0, max(-1.0, u))
+    if P[o] != 0.0:
+        u = -u
+    if u > 0.0:
+        v = P[o + 1] + u * P[o + 2]
+    elif u < 0.0:
+        v = P[o + 3] + u * P[o + 4]
+    else:
+        v = P[o + 5]
+    return min(2000, max(1000, round(v)))
+
+
 class AnglesEncoder:
     """The angles mode's command for one StickMap, its numbers bound once: the per-tick path.
 
@@ -277,15 +347,15 @@ class AnglesEncoder:
     operations -- ``lean_sticks`` (the thrust axis of Q_d (2.31) in the heading frame,
     shortened to ANGLE_MAX), ``input_expo_inverse`` for the yaw rate, ``stick_pwm`` per
     channel (the constants of ``pwm_from_norm`` summed here as it sums them), each PWM
-    clamped to 1000..2000 and every other channel "ignore" -- written out in one function,
-    since the calls and attribute look-ups cost more than the arithmetic.
-    tests/test_pipeline_fast.py holds it to the straightforward code bit for bit.
+    clamped to 1000..2000 and every other channel "ignore": compiled (``_k_angles``) for
+    the common case, written out in Python (``_encode``) for the rest and where numba is
+    off. tests/test_pipeline_fast.py holds both to the straightforward code bit for bit.
     StickMap guarantees the throttle channel is none of these, so it stays "ignore".
     """
 
-    __slots__ = ("stick_map", "_a", "_lim", "_rate_max", "_expo", "_chans", "_cals")
+    __slots__ = ("stick_map", "_a", "_lim", "_rate_max", "_expo", "_chans", "_cals", "_P", "compiled")
 
-    def __init__(self, m: StickMap = StickMap()) -> None:
+    def __init__(self, m: StickMap = StickMap(), compiled: bool = True) -> None:
         self.stick_map = m
         self._a = min(float(m.angle_max_rad), math.radians(85.0))  # rc_input_to_roll_pitch's cap
         self._lim = math.tan(self._a)
@@ -296,10 +366,30 @@ class AnglesEncoder:
         self._cals = tuple((bool(c.reversed), c.trim_us + c.dz_us, c.max_us - c.trim_us - c.dz_us,
                             c.trim_us - c.dz_us, c.trim_us - c.dz_us - c.min_us, c.trim_us)
                            for c in (m.roll, m.pitch, m.yaw))
+        self._P = np.array([self._a, self._lim, self._rate_max, self._expo]
+                           + [float(v) for cal in self._cals for v in cal], dtype=float)
+        self.compiled = bool(compiled) and JIT_ENABLED
 
     def encode(self, target_system: int, target_component: int, q_d, yaw_now_rad: float,
                yaw_rate_rad_s: float | None):
         """(RC_CHANNELS_OVERRIDE, roll_rad, pitch_rad); CommandError on anything non-finite."""
+        if self.compiled and type(q_d) is np.ndarray and q_d.dtype == np.float64 and q_d.shape == (4,):
+            has_yaw = yaw_rate_rad_s is not None
+            ok, roll, pitch, pr, pp, py = _k_angles(q_d, float(yaw_now_rad),
+                                                    float(yaw_rate_rad_s) if has_yaw else 0.0, has_yaw, self._P)
+            if ok:
+                fields = _IGNORE_FIELDS.copy()
+                ch = self._chans
+                fields[ch[0]] = pr
+                fields[ch[1]] = pp
+                if has_yaw:
+                    fields[ch[2]] = py
+                return _rc_message(int(target_system), int(target_component), fields), roll, pitch
+        return self._encode(target_system, target_component, q_d, yaw_now_rad, yaw_rate_rad_s)
+
+    def _encode(self, target_system: int, target_component: int, q_d, yaw_now_rad: float,
+                yaw_rate_rad_s: float | None):
+        """``encode`` in Python: every input, and the errors."""
         isfinite = math.isfinite
         # -- _axis_in_heading_frame: z = R(Q_d)^T e3 (2.31), h = Rz(-yaw) z
         w, x, y, z = (q_d.tolist() if isinstance(q_d, np.ndarray) and q_d.dtype.kind == "f"
