@@ -104,6 +104,53 @@ def test_type_filter_decodes_only_those_but_counts_all(tmp_path, engine):
         TlogReader(path, types=["NOT_A_MESSAGE"])
 
 
+def test_header_only_types_keep_their_place_and_header(tmp_path, engine):
+    from sitl_ctl.replay.tlog import FrameHeader
+
+    path = tmp_path / "h.tlog"
+    _write_log(path, rows=12, v1_every=4)
+    full = list(TlogReader(path, types=["ATTITUDE", "HIGHRES_IMU", "RC_CHANNELS"]))
+    r = TlogReader(path, types=["ATTITUDE", "HIGHRES_IMU"], header_only=["RC_CHANNELS", "HIGHRES_IMU"])
+    got = list(r)
+    assert [t for t, _ in got] == [t for t, _ in full]
+    for (_, a), (_, b) in zip(got, full):
+        assert a.get_type() == b.get_type()
+        assert (a._header.srcSystem, a.get_srcSystem(), a.get_srcComponent(), a.get_seq(), a.get_msgId()) == \
+            (b._header.srcSystem, b.get_srcSystem(), b.get_srcComponent(), b.get_seq(), b.get_msgId())
+        assert isinstance(a, FrameHeader) == (b.get_type() != "ATTITUDE")
+    assert r.stats.frames == 12 * 7 and r.stats.by_type["RC_CHANNELS"] == 12
+    with pytest.raises(ValueError, match="NOT_A_MESSAGE"):
+        TlogReader(path, header_only=["NOT_A_MESSAGE"])
+
+
+def test_replay_reads_the_imu_messages_the_pipeline_drops_as_headers_only(tmp_path, monkeypatch):
+    """The ArduCopter SITL log's first seconds: RAW_IMU and SCALED_IMU2 are dropped by the
+    autopilot estimator's pipeline (it reads SCALED_IMU); read as headers only, the replay
+    is the one that decodes them: the same rows, commands and counts."""
+    from sitl_ctl.bench import SITL_LOG
+    from sitl_ctl.replay.engine import replay_file
+    from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig
+
+    assert Pipeline(PipelineConfig()).dropped_types() == {"RAW_IMU", "HIGHRES_IMU", "SCALED_IMU2", "SCALED_IMU3"}
+    assert Pipeline(PipelineConfig(estimator="ecf")).dropped_types() == set()  # imu "auto": the first in the log
+    assert Pipeline(PipelineConfig(estimator="ecf", imu="RAW_IMU")).dropped_types() == \
+        {"SCALED_IMU", "HIGHRES_IMU", "SCALED_IMU2", "SCALED_IMU3"}
+    path = tmp_path / "sitl_head.tlog"
+    path.write_bytes(SITL_LOG.read_bytes()[:400_000])
+    runs = []
+    for dropped in (None, frozenset()):
+        if dropped is not None:  # every message decoded, as before the pipeline said what it drops
+            monkeypatch.setattr(Pipeline, "dropped_types", lambda self: dropped)
+        res = replay_file(path, ticks="rate", rate_hz=100.0, keep_log=True)
+        runs.append((res.pop("_runlog").arrays(), {k: v for k, v in res.items() if "wall" not in k
+                                                     and "realtime" not in k and k not in ("first_tick_s", "msgs_per_s")}))
+    (rows_a, sum_a), (rows_b, sum_b) = runs
+    assert sum_a == sum_b and sum_a["ticks"] > 300 and sum_a["decoded_messages"] > 2 * sum_a["ticks"]
+    assert rows_a.keys() == rows_b.keys()
+    for k in rows_a:
+        np.testing.assert_array_equal(rows_a[k], rows_b[k], err_msg=k)
+
+
 def _corrupt(frames, edits):
     """Rebuild the file bytes from (t_us, frame) records with per-record edits applied."""
     out = bytearray()

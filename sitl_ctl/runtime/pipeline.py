@@ -17,8 +17,8 @@ docstring. Briefly, the math depends only on
 ``tick(t_s, log=False)`` is the same step without the log row (a replay that keeps no log);
 the per-tick path is written in plain floats where NumPy on 3-vectors would cost more than
 the math (finiteness, norms, the horizontal error), and what does not change per tick (the
-stick map, the record dispatch, m g) is bound once: tests/test_pipeline_fast.py checks that
-bytes and rows are those of the straightforward code.
+angles encoder of the stick map, the record dispatch, m g) is bound once:
+tests/test_pipeline_fast.py checks that bytes and rows are those of the straightforward code.
 
 The first ``tick`` is the engage: the reference is anchored where the vehicle is then
 (the thesis's semi-automatic mode: the desired position is held or moved horizontally from
@@ -350,7 +350,8 @@ class Pipeline:
 
     def _bind(self) -> None:
         """What every tick and message would otherwise look up again: the estimator's inputs
-        by record class, the thrust given in angles/rates, the stick map of the settings."""
+        by record class, the thrust given in angles/rates (the angles encoder is bound with
+        the settings, in set_vehicle_params)."""
         est = self.estimator
         h: dict[type, Any] = {ImuSample: est.on_imu, MagSample: est.on_mag, GpsSample: est.on_gps,
                               RcSample: self._on_rc}
