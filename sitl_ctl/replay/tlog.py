@@ -190,6 +190,28 @@ class _Decoder:
         return m
 
 
+def _formats(fmt: str) -> list[str]:
+    """Split a struct format ('<QfffB16s') into its items, for the string-field check."""
+    out, num = [], ""
+    for ch in fmt.lstrip("<>=!@"):
+        if ch.isdigit():
+            num += ch
+        else:
+            out.append(num + ch)
+            num = ""
+    return out
+
+
+def _skip_to(st, i: int, j: int | None, n: int) -> int | None:
+    """Count the bytes skipped from a bad record at i to the next good one at j (or to the
+    end of the file, n, when resync found none) and return where reading goes on (None: stop)."""
+    if j is None:
+        st.skipped_bytes += n - i
+        return None
+    st.skipped_bytes += j - i
+    return j
+
+
 class FrameHeader:
     """A frame read without its payload: its type and header fields, nothing decoded.
 
@@ -229,28 +251,6 @@ class FrameHeader:
 
     def __repr__(self) -> str:
         return f"FrameHeader({self._type}, sys={self.srcSystem}, comp={self.srcComponent})"
-
-
-def _formats(fmt: str) -> list[str]:
-    """Split a struct format ('<QfffB16s') into its items, for the string-field check."""
-    out, num = [], ""
-    for ch in fmt.lstrip("<>=!@"):
-        if ch.isdigit():
-            num += ch
-        else:
-            out.append(num + ch)
-            num = ""
-    return out
-
-
-def _skip_to(st, i: int, j: int | None, n: int) -> int | None:
-    """Count the bytes skipped from a bad record at i to the next good one at j (or to the
-    end of the file, n, when resync found none) and return where reading goes on (None: stop)."""
-    if j is None:
-        st.skipped_bytes += n - i
-        return None
-    st.skipped_bytes += j - i
-    return j
 
 
 class TlogReader:
