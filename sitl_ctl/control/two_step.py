@@ -618,7 +618,7 @@ class TwoStepController(ThetaInMemory):
             "thrust_floor": float(r["thrust_floor"]),
             "invalid_input": invalid,
         }
-        if self.gains.force:
+        if self.n_theta == 9:  # theta ends with d^ when gains.force (read once, not per step)
             internals["d_hat"] = th[6:9]
         if invalid:
             self.last_invalid_reason = REASONS[int(r["reason"])]

@@ -342,7 +342,8 @@ class Pipeline:
         # and flew on the EKF while age.gps kept growing. With ecf it is not an input.
         self._local_position_is_input = config.estimator != "ecf"
         self._lockstep = config.time_base == "lockstep"
-        self._row_keys: dict[tuple[str, str], str] = {}
+        self._age_keys: dict[str, str] = {}  # log column names, made once per key: "age.<k>_s"
+        self._ctl_keys: dict[str, str] = {}  # "ctl.<k>"
         # (the autopilot estimator takes only SCALED_IMU's gyro for omega, as it always has)
         self._imu_type: str | None = (config.imu if config.imu != "auto" else
                                       "SCALED_IMU" if config.estimator == "autopilot" else None)
@@ -641,24 +642,26 @@ class Pipeline:
             "omega_cmd_rad_s": out.omega_cmd_rad_s, "saturated": saturated,
             "pilot_throttle_us": self.pilot_throttle_us(),
         }
-        keys = self._row_keys  # "age.<k>_s" / "ctl.<k>" names, made once per key
+        keys = self._age_keys
         for k, v in state.ages_s.items():
-            name = keys.get(("age", k))
+            name = keys.get(k)
             if name is None:
-                name = keys[("age", k)] = f"age.{k}_s"
+                name = keys[k] = f"age.{k}_s"
             row[name] = v
-        ndarray, f64 = np.ndarray, np.float64
+        keys = self._ctl_keys
+        ndarray = np.ndarray
         for k, v in out.internals.items():
-            if type(v) is ndarray and v.dtype == f64:
-                arr = v  # what np.asarray(v, dtype=float) returns for it: v itself
+            # a float64 array is what np.asarray(v, dtype=float) returns for it: v itself
+            if type(v) is ndarray and (v.dtype is _F64 or v.dtype == _F64):
+                arr = v
             else:
                 try:
                     arr = np.asarray(v, dtype=float)
                 except (TypeError, ValueError):
                     continue
-            name = keys.get(("ctl", k))
+            name = keys.get(k)
             if name is None:
-                name = keys[("ctl", k)] = k if k.startswith("ctl.") else f"ctl.{k}"
+                name = keys[k] = k if k.startswith("ctl.") else f"ctl.{k}"
             row[name] = arr
         theta = getattr(self.controller, "theta", None)
         if theta is not None and np.size(theta):
@@ -668,6 +671,9 @@ class Pipeline:
         row.update(out_mod.command_fields(cmd))
         row.update(extra)
         return row
+
+
+_F64 = np.dtype(np.float64)
 
 
 def _all_finite(*arrays) -> bool:
