@@ -17,8 +17,8 @@ docstring. Briefly, the math depends only on
 ``tick(t_s, log=False)`` is the same step without the log row (a replay that keeps no log);
 the per-tick path is written in plain floats where NumPy on 3-vectors would cost more than
 the math (finiteness, norms, the horizontal error), and what does not change per tick (the
-stick map, the record dispatch, m g) is bound once: tests/test_pipeline_fast.py checks that
-bytes and rows are those of the straightforward code.
+angles encoder of the stick map, the record dispatch, m g) is bound once:
+tests/test_pipeline_fast.py checks that bytes and rows are those of the straightforward code.
 
 The first ``tick`` is the engage: the reference is anchored where the vehicle is then
 (the thesis's semi-automatic mode: the desired position is held or moved horizontally from
@@ -179,6 +179,7 @@ class AutopilotEstimator:
         self.att: AttitudeSample | None = None
         self.pos: LocalPositionSample | None = None
         self.imu: ImuSample | None = None
+        self._unit_q: tuple = (None, None)  # (attitude sample, its unit Q): once per sample
 
     def on_attitude(self, s: AttitudeSample) -> None:
         self.att = s
@@ -203,9 +204,12 @@ class AutopilotEstimator:
         if not self.ready:
             raise TickError("no attitude or local position yet")
         att, pos, imu = self.att, self.pos, self.imu
-        q = att.q
-        # |Q| as np.linalg.norm computes it for a 1-D float vector, sqrt(q . q): the same float
-        q = q / max(math.sqrt(float(q.dot(q))), 1e-12)
+        of, q = self._unit_q
+        if of is not att:  # a new sample (ticks outnumber attitude messages)
+            q = att.q
+            # |Q| as np.linalg.norm computes it for a 1-D float vector, sqrt(q . q): the same float
+            q = q / max(math.sqrt(float(q.dot(q))), 1e-12)
+            self._unit_q = (att, q)
         omega = imu.gyro_rad_s if (imu is not None and imu.t_s >= att.t_s) else att.omega_rad_s
         return VehicleState(t_s, pos.p_ned_m, pos.v_ned_m_s, q, omega,
                             {"attitude": t_s - att.t_s, "local_position": t_s - pos.t_s})
@@ -231,16 +235,26 @@ class AnchoredReference:
     """
 
     def __init__(self, base, p0_ned_m: np.ndarray, yaw0_rad: float, t0_s: float) -> None:
+        from sitl_ctl.control.reference import TableReference
+
         self.base = base
         s0 = base.sample(0.0)
         self._dp = np.asarray(p0_ned_m, dtype=float) - s0.p
         self._dyaw = float(yaw0_rad) - float(s0.yaw_rad)
         self.t0_s = float(t0_s)
+        # a reference sampled from its kernel's table: shifted there, one ReferenceSample a tick
+        self._table = base.table if type(base).sample is TableReference.sample else None
 
     def sample(self, t_s: float) -> ReferenceSample:
-        s = self.base.sample(float(t_s) - self.t0_s)
-        return ReferenceSample(float(t_s), s.p + self._dp, s.v, s.a, s.j, s.s,
-                               float(s.yaw_rad) + self._dyaw, s.yaw_rate_rad_s, s.yaw_acc_rad_s2)
+        t = float(t_s)
+        table = self._table
+        if table is None:
+            s = self.base.sample(t - self.t0_s)
+            return ReferenceSample(t, s.p + self._dp, s.v, s.a, s.j, s.s,
+                                   float(s.yaw_rad) + self._dyaw, s.yaw_rate_rad_s, s.yaw_acc_rad_s2)
+        d = table(t - self.t0_s)  # = base.sample's numbers, as reference._sample_from reads them
+        return ReferenceSample(t, d[0, :3] + self._dp, d[1, :3], d[2, :3], d[3, :3], d[4, :3],
+                               float(d[0, 3]) + self._dyaw, float(d[1, 3]), float(d[2, 3]))
 
 
 # ---------------------------------------------------------------------------------------
@@ -328,7 +342,8 @@ class Pipeline:
         # and flew on the EKF while age.gps kept growing. With ecf it is not an input.
         self._local_position_is_input = config.estimator != "ecf"
         self._lockstep = config.time_base == "lockstep"
-        self._row_keys: dict[tuple[str, str], str] = {}
+        self._age_keys: dict[str, str] = {}  # log column names, made once per key: "age.<k>_s"
+        self._ctl_keys: dict[str, str] = {}  # "ctl.<k>"
         # (the autopilot estimator takes only SCALED_IMU's gyro for omega, as it always has)
         self._imu_type: str | None = (config.imu if config.imu != "auto" else
                                       "SCALED_IMU" if config.estimator == "autopilot" else None)
@@ -336,7 +351,8 @@ class Pipeline:
 
     def _bind(self) -> None:
         """What every tick and message would otherwise look up again: the estimator's inputs
-        by record class, the thrust given in angles/rates, the stick map of the settings."""
+        by record class, the thrust given in angles/rates (the angles encoder is bound with
+        the settings, in set_vehicle_params)."""
         est = self.estimator
         h: dict[type, Any] = {ImuSample: est.on_imu, MagSample: est.on_mag, GpsSample: est.on_gps,
                               RcSample: self._on_rc}
@@ -376,7 +392,8 @@ class Pipeline:
                               target_component=(self.config.target_component if target_component is None
                                                 else int(target_component)))
         self.angles = AnglesSettings.from_params(vp) if self.mode is OutputMode.ANGLES else None
-        self._stick_map = self.angles.stick_map if self.angles is not None else None
+        self._angles_encoder = (out_mod.encode.AnglesEncoder(self.angles.stick_map) if self.angles is not None
+                                else None)
         self.rates = RatesSettings.from_params(vp) if self.mode is OutputMode.RATES else None
         # motors: the passthrough map is known once SERVOn_FUNCTION is read (preflight)
         has_servo = all(f"SERVO{i}_FUNCTION" in vp for i in range(1, 5))
@@ -468,6 +485,14 @@ class Pipeline:
                 est.on_gps(r)
             elif isinstance(r, RcSample):
                 self.rc = r
+
+    def dropped_types(self) -> frozenset[str]:
+        """Message types ``on_message`` drops unread, whatever they hold: the IMU messages
+        other than the one the estimator reads, once that one is fixed. (A replay reads
+        only their headers: ``TlogReader(header_only=...)``.)"""
+        if self._imu_type is None:
+            return frozenset()
+        return frozenset(IMU_TYPES) - {self._imu_type}
 
     @property
     def imu_type(self) -> str | None:
@@ -582,7 +607,7 @@ class Pipeline:
         mode = self.mode
         try:
             if mode is OutputMode.ANGLES:
-                msg, extra = out_mod.angles_command(out, state, self.angles, ts, tc, self._stick_map)
+                msg, extra = out_mod.angles_command(out, state, self.angles, ts, tc, encoder=self._angles_encoder)
             elif mode is OutputMode.RATES:
                 if thrust_frac is None and not math.isfinite(self.pilot_throttle_us()):
                     raise TickError("rates output with --altitude pilot needs the pilot's throttle (RC_CHANNELS) "
@@ -617,24 +642,26 @@ class Pipeline:
             "omega_cmd_rad_s": out.omega_cmd_rad_s, "saturated": saturated,
             "pilot_throttle_us": self.pilot_throttle_us(),
         }
-        keys = self._row_keys  # "age.<k>_s" / "ctl.<k>" names, made once per key
+        keys = self._age_keys
         for k, v in state.ages_s.items():
-            name = keys.get(("age", k))
+            name = keys.get(k)
             if name is None:
-                name = keys[("age", k)] = f"age.{k}_s"
+                name = keys[k] = f"age.{k}_s"
             row[name] = v
-        ndarray, f64 = np.ndarray, np.float64
+        keys = self._ctl_keys
+        ndarray = np.ndarray
         for k, v in out.internals.items():
-            if type(v) is ndarray and v.dtype == f64:
-                arr = v  # what np.asarray(v, dtype=float) returns for it: v itself
+            # a float64 array is what np.asarray(v, dtype=float) returns for it: v itself
+            if type(v) is ndarray and (v.dtype is _F64 or v.dtype == _F64):
+                arr = v
             else:
                 try:
                     arr = np.asarray(v, dtype=float)
                 except (TypeError, ValueError):
                     continue
-            name = keys.get(("ctl", k))
+            name = keys.get(k)
             if name is None:
-                name = keys[("ctl", k)] = k if k.startswith("ctl.") else f"ctl.{k}"
+                name = keys[k] = k if k.startswith("ctl.") else f"ctl.{k}"
             row[name] = arr
         theta = getattr(self.controller, "theta", None)
         if theta is not None and np.size(theta):
@@ -644,6 +671,9 @@ class Pipeline:
         row.update(out_mod.command_fields(cmd))
         row.update(extra)
         return row
+
+
+_F64 = np.dtype(np.float64)
 
 
 def _all_finite(*arrays) -> bool:
