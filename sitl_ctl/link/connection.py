@@ -10,7 +10,9 @@
     tcpin:0.0.0.0:5760      listen for TCP clients (several at once)
     /dev/ttyACM0,921600     serial port and baud (COM3,57600 on Windows)
 
-It speaks MAVLink 2 with the ``ardupilotmega`` dialect, using pymavlink only as the codec:
+It speaks MAVLink 2 with the ``ardupilotmega`` dialect. Received bytes are parsed by
+``framing.StreamParser`` (the compiled frame scanner the tlog reader uses; it delivers what
+pymavlink's parser would), messages are pymavlink's objects and pymavlink packs what we send;
 the sockets are our own so that nothing ever blocks, prints, or reconnects behind our back.
 A client's link believes only the vehicle it locked onto, and with a key only signed frames
 (``Link``; keys and policies in ``signing.py``).
@@ -53,6 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
+from sitl_ctl.link.framing import FrameDecoder, StreamParser
 from sitl_ctl.replay.tlog import TlogWriter
 
 os.environ["MAVLINK20"] = "1"  # before mavutil is imported anywhere: MAVLink 2 framing
@@ -650,15 +653,6 @@ def _source_str(source) -> str | None:
     return str(source)
 
 
-def _frame_header(data: bytes) -> tuple[bool, int, int, int]:
-    """(signed, system id, component id, message id) from a raw frame's header (0s if short)."""
-    if len(data) >= 10 and data[0] == mavlink.PROTOCOL_MARKER_V2:
-        return bool(data[2] & mavlink.MAVLINK_IFLAG_SIGNED), data[5], data[6], data[7] | data[8] << 8 | data[9] << 16
-    if len(data) >= 6 and data[0] == mavlink.PROTOCOL_MARKER_V1:
-        return False, data[3], data[4], data[5]
-    return False, 0, 0, -1
-
-
 def _msg_name(msg_id: int) -> str:
     t = mavlink.mavlink_map.get(msg_id)
     return t.msgname if t is not None else f"MSG({msg_id})"
@@ -668,23 +662,14 @@ _NEW_STREAM_WINDOW = 60 * 100 * 1000  # a new stream may start at most 1 min (10
 
 
 class _Codec(mavlink.MAVLink):
-    """pymavlink's codec, checking a signature the way the MAVLink C library does
+    """pymavlink's codec (it packs and signs what we send, and holds the signing state),
+    checking a received signature the way the MAVLink C library does
     (mavlink_signature_check): the signature first, then the stream's timestamp. pymavlink
     records a stream's timestamp before it compares the signature, so one forged frame with
-    a far-future timestamp would make every genuine frame of that stream look replayed."""
+    a far-future timestamp would make every genuine frame of that stream look replayed.
+    ``sig_failure`` says why the last refused signature was refused."""
 
     sig_failure = ""
-
-    def decode(self, msgbuf):
-        """pymavlink's decode; a refused signed frame's reason says why: "Invalid signature
-        (bad_signature)" or "(replayed)"."""
-        self.sig_failure = ""
-        try:
-            return super().decode(msgbuf)
-        except mavlink.MAVError as e:
-            if e.message == "Invalid signature" and self.sig_failure:
-                raise mavlink.MAVError(f"Invalid signature ({self.sig_failure})") from None
-            raise
 
     def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
         s = self.signing
@@ -748,8 +733,9 @@ class Link:
         self.url = url
         self._t = transport
         self.mav = _Codec(None, srcSystem=int(source_system), srcComponent=int(source_component))
-        self.mav.robust_parsing = True
-        self._parsers: dict = {None: self.mav}  # source -> codec; all share self.mav.signing
+        self._decoder = FrameDecoder(mavlink)
+        # source -> parser; all judge signatures with self.mav (its signing state)
+        self._parsers: dict = {None: StreamParser(self._decoder, self.mav)}
         self.lock_vehicle = bool(lock_vehicle)
         self.locked: tuple | None = None  # (source, system id, component id) of the vehicle
         self._dest = None  # where we send once locked (None: every peer)
@@ -847,35 +833,32 @@ class Link:
                     if k is not None and (self.locked is None or k != self.locked[0]):
                         del self._parsers[k]
                         break
-            p = _Codec(None, srcSystem=self.source_system, srcComponent=self.source_component)
-            p.robust_parsing = True
-            p.signing = self.mav.signing
+            p = StreamParser(self._decoder, self.mav)
             self._parsers[source] = p
         return p
 
-    def _parse(self, p, data: bytes) -> list:
-        try:
-            return p.parse_buffer(data) or []
-        except Exception:  # robust_parsing turns most errors into BAD_DATA; this is the rest
-            self.stats.rx_bad += 1
-            return []
+    def _parse(self, source, data: bytes) -> list:
+        """``data`` from ``source`` through its parser: the messages; damage and frames the
+        signing rules refuse go to the counters."""
+        p = self._parser(source)
+        bad = p.bad
+        msgs = p.feed(data)
+        st = self.stats
+        st.rx_bad += p.bad - bad
+        if p.rejected:
+            for kind, sysid, compid, msg_id in p.rejected:
+                st.note_rejected(kind, source, sysid, compid, _msg_name(msg_id))
+            p.rejected.clear()
+        return msgs
 
     def _read_parse(self) -> list[tuple[float, object]]:
         if self._closed:
             return []
-        chunks = self._t.read_from()
         batches = []
-        if not chunks:
-            for source, p in list(self._parsers.items()):
-                msgs = self._drain_parser(p)
-                if msgs:
-                    batches.append((source, msgs))
-        else:
-            for source, data in chunks:
-                p = self._parser(source)
-                msgs = self._parse(p, data)
-                if msgs:
-                    batches.append((source, msgs))
+        for source, data in self._t.read_from():
+            msgs = self._parse(source, data)
+            if msgs:
+                batches.append((source, msgs))
         if not batches:
             return []
         t_rx = time.monotonic()
@@ -884,9 +867,6 @@ class Link:
         add_peer = getattr(self._t, "add_peer", None)
         for source, msgs in batches:
             for m in msgs:
-                if m.get_type() == "BAD_DATA":
-                    self._count_bad(source, m)
-                    continue
                 lk = self.locked
                 if lk is not None and ((source is not None and source != lk[0]) or m.get_srcSystem() != lk[1]
                                        or m.get_srcComponent() != lk[2]):
@@ -901,28 +881,6 @@ class Link:
                     self.tlog.write(m.get_msgbuf(), t_wall)
                 self._on_message(m, t_rx, source)
                 out.append((t_rx, m))
-        return out
-
-    def _count_bad(self, source, m) -> None:
-        reason = str(getattr(m, "reason", ""))
-        if not reason.startswith("Invalid signature"):  # pymavlink's words for a refused frame
-            self.stats.rx_bad += 1
-            return
-        signed, sysid, compid, msg_id = _frame_header(bytes(m.data))
-        kind = ("replayed" if "replayed" in reason else "bad_signature") if signed else "unsigned"
-        self.stats.note_rejected(kind, source, sysid, compid, _msg_name(msg_id))
-
-    def _drain_parser(self, p) -> list:
-        out = []
-        while True:
-            try:
-                m = p.parse_char(b"")
-            except Exception:
-                self.stats.rx_bad += 1
-                break
-            if m is None:
-                break
-            out.append(m)
         return out
 
     def _on_message(self, m, t_rx: float, source=None) -> None:

@@ -8,7 +8,8 @@ with nothing between records. ``TlogReader`` walks the file in memory, checks ev
 CRC (CRC-16/MCRF4XX with the message's CRC_EXTRA, the same check pymavlink makes) and
 decodes frames into pymavlink message objects equal to what ``MAVLink.decode`` returns.
 The walk and the CRCs run compiled (``_k_scan``, numba; ``_iter_python`` is the readable
-reference it is tested against), only the frames asked for are decoded, in Python: on the
+reference it is tested against), only the frames asked for are decoded, in Python, by the
+frame check and decoder the live link parses with (``sitl_ctl.link.framing``): on the
 bench's synthetic log that reads about 6x as many messages per second as pymavlink's own
 byte-at-a-time tlog reader (``sitl-ctl bench``, "our tlog reader alone"). The replay has to
 stay within half of pymavlink's raw parse rate while also running the estimator and the
@@ -46,7 +47,6 @@ the stamps present, whatever their order.
 from __future__ import annotations
 
 import atexit
-import operator
 import os
 import struct
 import time
@@ -58,39 +58,13 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from sitl_ctl._jit import JIT_ENABLED, jit
+from sitl_ctl.link.framing import (HEADER_V1, HEADER_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIGNATURE_LEN,
+                                   FrameDecoder, crc_extra_table, default_dialect, k_frame, x25crc)
 
-try:  # pymavlink's own fast CRC (a C extension), and the pure-Python fallback
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
-except Exception:  # pragma: no cover - exercised only where fastcrc is missing
-    _mcrf4xx = None
-
-MAGIC_V1 = 0xFE
-MAGIC_V2 = 0xFD
-HEADER_V1 = 6  # magic, len, seq, sysid, compid, msgid
-HEADER_V2 = 10  # magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes)
-SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
 RESYNC_WINDOW_S = 3 * 24 * 3600.0  # as pymavlink's mavlogfile.scan_timestamp
 CLOCK_STEP_RECORDS = 8  # late records in a stream-like row that make a backward clock step
 _TS = struct.Struct(">Q")
-
-
-def _x25_py(data: bytes, crc: int = 0xFFFF) -> int:
-    for b in data:
-        tmp = b ^ (crc & 0xFF)
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = (crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)
-    return crc & 0xFFFF
-
-
-x25crc = _mcrf4xx if _mcrf4xx is not None else _x25_py
-
-
-def default_dialect():
-    """The MAVLink v2 ``ardupilotmega`` dialect (a superset of ``common``; decodes v1 too)."""
-    from pymavlink.dialects.v20 import ardupilotmega
-
-    return ardupilotmega
+_Decoder = FrameDecoder  # the frame decoder, shared with the live link
 
 
 @dataclass
@@ -127,79 +101,6 @@ class TlogStats:
         d["bad_frames"] = self.bad_frames
         d["log_duration_s"] = self.log_duration_s
         return d
-
-
-class _Decoder:
-    """Frame bytes -> pymavlink message, field for field what ``MAVLink.decode`` builds."""
-
-    def __init__(self, dialect) -> None:
-        self.d = dialect
-        self.crc_extra: dict[int, int] = {mid: cls.crc_extra for mid, cls in dialect.mavlink_map.items()}
-        self._plans: dict[int, tuple] = {}
-
-    def plan(self, msgid: int) -> tuple:
-        p = self._plans.get(msgid)
-        if p is None:
-            cls = self.d.mavlink_map[msgid]
-            lengths = list(cls.lengths)
-            orders = tuple(cls.orders)
-            if sum(lengths) == len(lengths):  # no arrays: a permutation of the unpacked tuple
-                layout = None
-                pick = operator.itemgetter(*orders) if len(orders) > 1 else (lambda t, i=orders[0]: (t[i],))
-            else:  # (start, length) per field in declaration order
-                layout = [(sum(lengths[:order]), lengths[order]) for order in orders]
-                pick = None
-            has_bytes = any(fmt.endswith("s") for fmt in _formats(cls.unpacker.format))
-            p = (cls, cls.unpacker, cls.unpacker.size, pick, layout, has_bytes)
-            self._plans[msgid] = p
-        return p
-
-    def decode(self, buf, start: int, end: int, hdr: int, plen: int, sig: int, msgid: int | None = None):
-        """The frame buf[start:end] (header at start) as a message object."""
-        if msgid is None:
-            msgid = (buf[start + 5] if hdr == HEADER_V1 else
-                     buf[start + 7] | (buf[start + 8] << 8) | (buf[start + 9] << 16))
-        p = self._plans.get(msgid)
-        cls, unpacker, csize, pick, layout, has_bytes = p if p is not None else self.plan(msgid)
-        p0 = start + hdr
-        if plen >= csize:
-            t = unpacker.unpack_from(buf, p0)
-        else:  # MAVLink 2 trims trailing zero bytes of the payload: pad them back
-            t = unpacker.unpack(bytes(buf[p0:p0 + plen]) + bytes(csize - plen))
-        if layout is None:
-            fields = pick(t)
-        else:
-            fields = []
-            for tip, L in layout:
-                f = t[tip]
-                fields.append(f if L == 1 or isinstance(f, bytes) else list(t[tip:tip + L]))
-        if has_bytes:
-            fields = [f.rstrip(b"\x00") if isinstance(f, bytes) else f for f in fields]
-        m = cls(*fields)
-        h = m._header  # the constructor made MAVLink_header(msgid); fill in the rest
-        h.mlen = plen
-        if hdr == HEADER_V2:
-            h.incompat_flags = buf[start + 2]
-            h.compat_flags = buf[start + 3]
-            h.seq, h.srcSystem, h.srcComponent = buf[start + 4], buf[start + 5], buf[start + 6]
-        else:
-            h.seq, h.srcSystem, h.srcComponent = buf[start + 2], buf[start + 3], buf[start + 4]
-        mb = m._msgbuf = bytearray(buf[start:end])
-        m._payload = mb[6:end - start - 2 - sig]  # sic: what pymavlink's decode stores
-        m._crc = buf[end - sig - 2] | (buf[end - sig - 1] << 8)
-        return m
-
-
-def _formats(fmt: str) -> list[str]:
-    """Split a struct format ('<QfffB16s') into its items, for the string-field check."""
-    out, num = [], ""
-    for ch in fmt.lstrip("<>=!@"):
-        if ch.isdigit():
-            num += ch
-        else:
-            out.append(num + ch)
-            num = ""
-    return out
 
 
 def _skip_to(st, i: int, j: int | None, n: int) -> int | None:
@@ -310,11 +211,8 @@ class TlogReader:
         return self._iter_jit() if self.engine == "jit" else self._iter_python()
 
     def _tables(self):
-        size = max(1 << 16, max(self._dec.crc_extra, default=0) + 1)
-        extra = np.full(size, -1, dtype=np.int16)
-        for mid, e in self._dec.crc_extra.items():
-            extra[mid] = e
-        want = np.zeros(size, dtype=np.uint8)
+        extra = crc_extra_table(self._dec.crc_extra)
+        want = np.zeros(extra.shape[0], dtype=np.uint8)
         for mid in self._want:
             want[mid] = 1
         return extra, want
@@ -526,16 +424,6 @@ _STAMP_MAX = 1 << 53  # stamps are clamped here: a corrupt one cannot overflow t
 
 
 @jit
-def _k_crc(buf, a, b, crc):
-    """CRC-16/MCRF4XX of buf[a:b] continued from ``crc`` (MAVLink's x25)."""
-    for k in range(a, b):
-        tmp = (np.int64(buf[k]) ^ (crc & 0xFF)) & 0xFF
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    return crc
-
-
-@jit
 def _k_stamp(buf, i):
     """The record's big-endian uint64 microseconds, clamped to [0, 2**53]."""
     if buf[i] != 0 or (buf[i + 1] & 0xE0) != 0:
@@ -547,47 +435,13 @@ def _k_stamp(buf, i):
 
 
 @jit
-def _k_frame(buf, i, n, extra):
-    """(code, end, hdr, plen, sig, msgid) of the record at i; code 0 good, 1 short,
-    2 no magic, 3 bad CRC, 4 unknown id (as TlogReader._frame_at)."""
-    if i + 8 + 6 + 2 > n:
-        return 1, 0, 0, 0, 0, 0
-    s = i + 8
-    magic = buf[s]
-    if magic == 0xFD:
-        if s + 10 + 2 > n:
-            return 1, 0, 0, 0, 0, 0
-        plen = np.int64(buf[s + 1])
-        sig = 13 if (buf[s + 2] & 1) else 0
-        hdr = 10
-        msgid = np.int64(buf[s + 7]) | (np.int64(buf[s + 8]) << 8) | (np.int64(buf[s + 9]) << 16)
-    elif magic == 0xFE:
-        plen = np.int64(buf[s + 1])
-        sig = 0
-        hdr = 6
-        msgid = np.int64(buf[s + 5])
-    else:
-        return 2, 0, 0, 0, 0, 0
-    end = s + hdr + plen + 2 + sig
-    if end > n:
-        return 1, 0, 0, 0, 0, 0
-    if msgid >= extra.shape[0] or extra[msgid] < 0:
-        return 4, end, hdr, plen, sig, msgid
-    crc = _k_crc(buf, s + 1, s + hdr + plen, np.int64(0xFFFF))
-    crc = _k_crc(extra, msgid, msgid + 1, crc)  # extra[msgid] as one more byte
-    if crc != (np.int64(buf[end - sig - 2]) | (np.int64(buf[end - sig - 1]) << 8)):
-        return 3, 0, 0, 0, 0, 0
-    return 0, end, hdr, plen, sig, msgid
-
-
-@jit
 def _k_resync(buf, i, n, extra, have_last, last_raw, window_us):
     """Next record start j > i with a good frame and a plausible stamp, or -1."""
     j = i + 1
     while j + 8 < n:
         m = buf[j + 8]
         if m == 0xFD or m == 0xFE:
-            code, _e, _h, _p, _s, _m = _k_frame(buf, j, n, extra)
+            code, _e, _h, _p, _s, _m = k_frame(buf, j + 8, n, extra)
             if code == 0:
                 if have_last == 0 or abs(float(_k_stamp(buf, j)) - float(last_raw)) <= window_us:
                     return j
@@ -604,7 +458,7 @@ def _k_scan(buf, extra, want, counts, st, prm, o_start, o_end, o_hdr, o_plen, o_
     k_out = 0
     i = st[0]
     while i < n and k_out < cap:
-        code, end, hdr, plen, sig, msgid = _k_frame(buf, i, n, extra)
+        code, end, hdr, plen, sig, msgid = k_frame(buf, i + 8, n, extra)
         if code == 4:
             # unknown id: trust its length only if a record (or EOF) follows
             if end == n or (end + 8 < n and (buf[end + 8] == 0xFD or buf[end + 8] == 0xFE)):
