@@ -222,16 +222,16 @@ def _period_frames(seconds: float, rate_hz: float) -> list[bytes]:
 
 def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
     """One whole tick as the live loop runs it, bytes to bytes: parse the period's MAVLink
-    (the link's pymavlink parser) -> Pipeline.on_message (records, estimator) ->
-    Pipeline.tick (controller, output mode) -> pack the command. Default pipeline config
-    (two-step, angles output, autopilot estimator)."""
+    (the link's parser, ``link.framing.StreamParser``) -> Pipeline.on_message (records,
+    estimator) -> Pipeline.tick (controller, output mode) -> pack the command. Default
+    pipeline config (two-step, angles output, autopilot estimator)."""
     from sitl_ctl.link.connection import mavlink
+    from sitl_ctl.link.framing import FrameDecoder, StreamParser
     from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig
 
     periods = _period_frames((n + 60) / rate_hz, rate_hz)
     pipe = Pipeline(PipelineConfig(rate_hz=rate_hz))
-    rx = mavlink.MAVLink(None)
-    rx.robust_parsing = True
+    rx = StreamParser(FrameDecoder(mavlink))
     tx = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
     perf = time.perf_counter_ns
     samples = []
@@ -240,7 +240,7 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
     for k, data in enumerate(periods):
         t = k / rate_hz
         a = perf()
-        msgs = rx.parse_buffer(data) or []
+        msgs = rx.feed(data)
         b = perf()
         for m in msgs:
             pipe.on_message(t, m)
@@ -262,6 +262,15 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
     out = {"what": "parse -> on_message -> tick -> pack, per control period", "rate_hz": rate_hz,
            "messages_per_tick": round(float(np.mean(n_msgs)), 2), **_stats_us(np.array(samples))}
     out["parts_median_us"] = {k: round(float(np.median(v)) / 1e3, 2) for k, v in parts.items()}
+    # the parser the link had before, on the same periods' bytes, for comparison
+    ref = mavlink.MAVLink(None)
+    ref.robust_parsing = True
+    ref_ns = []
+    for data in periods[50:50 + len(samples)]:
+        a = perf()
+        ref.parse_buffer(data)
+        ref_ns.append(perf() - a)
+    out["pymavlink_parse_median_us"] = round(float(np.median(ref_ns)) / 1e3, 2) if ref_ns else None
     return out
 
 
@@ -509,6 +518,7 @@ def format_table(r: dict) -> str:
             "tick")
         pm = t.get("parts_median_us", {})
         row("  parse / on_message / tick / pack", " / ".join(_fmt(pm.get(k)) for k in ("parse", "on_message", "tick", "encode")) + " µs")
+        row("  pymavlink's parse_buffer on the same bytes", f"{_fmt(t.get('pymavlink_parse_median_us'))} µs")
     s = r.get("sim", {})
     for mode in ("sampled", "continuous"):
         v = s.get(mode, {}) if not na(s) else s

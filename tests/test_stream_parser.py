@@ -267,3 +267,18 @@ def test_signed_frames_without_a_key_are_taken_and_with_one_judged():
     assert m.get_signed() and m._link_id == 2
     assert p.feed(f) == [] and p.rejected == [("replayed", 1, 1, M.MAVLINK_MSG_ID_ATTITUDE)]
     assert StreamParser(codec=_codec(_Codec, OTHER)).feed(f) == []
+
+
+def test_every_message_of_the_dialect_decodes_as_pymavlink_decodes_it():
+    """Each message id with a seeded random payload, whole and with its tail trimmed (as
+    MAVLink 2 trims zeros), from a v2 frame with a good CRC."""
+    rng = np.random.default_rng(21)
+    stream = bytearray()
+    for mid, cls in sorted(M.mavlink_map.items()):
+        size = cls.unpacker.size
+        for plen in (size, max(1, size // 2)):
+            f = bytearray((0xFD, plen, 0, 0, int(rng.integers(256)), 1, 1, mid & 0xFF, (mid >> 8) & 0xFF, mid >> 16))
+            f += rng.bytes(plen) + b"\x00\x00"
+            stream += _fix_crc(f)
+    msgs, bad, _ = assert_same([bytes(stream)])
+    assert len(msgs) == 2 * len(M.mavlink_map) and bad == 0
