@@ -13,17 +13,19 @@ Each fuzzed frame is one of
 - the message id swapped for another known one (same payload), CRC recomputed;
 - raw damage without a CRC fix: random bytes replaced, truncated, junk inserted.
 
-Every frame goes through pymavlink's parser as ``Link`` runs it (robust parsing; an
-exception from the parser is counted, as the Link counts it), then ``link.decode.Decoder``,
-then ``Pipeline.on_message``; every ``--tick-every`` frames the pipeline ticks and every
+Every frame goes through the link's parser (``link.framing.StreamParser``, as ``Link``
+runs it) and, beside it, pymavlink's robust parser, which must deliver the same messages
+(an exception from pymavlink's is counted), then ``link.decode.Decoder``, then
+``Pipeline.on_message``; every ``--tick-every`` frames the pipeline ticks and every
 outgoing message is checked to hold only finite numbers (the encoders in
 ``link/encode.py`` refuse non-finite input; a TickError is the session's NaN failsafe, a
 safe action, and is counted). The same frames, as tlog records with stamps (some
 damaged), go through ``replay.tlog.TlogReader``, in files of ``--per-file`` records.
 
-Failures (printed and in the exit status): an exception out of the decoder, the pipeline
-(other than TickError) or the tlog reader; a non-finite number in a decoded record or in a
-message the pipeline would send.
+Failures (printed and in the exit status): an exception out of the link's parser, the
+decoder, the pipeline (other than TickError) or the tlog reader; the link's parser and
+pymavlink's delivering different messages; a non-finite number in a decoded record or in
+a message the pipeline would send.
 """
 from __future__ import annotations
 
@@ -39,7 +41,8 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 
 from sitl_ctl.link.connection import mavlink  # noqa: E402
-from sitl_ctl.replay.tlog import TlogReader, x25crc  # noqa: E402
+from sitl_ctl.link.framing import StreamParser, x25crc  # noqa: E402
+from sitl_ctl.replay.tlog import TlogReader  # noqa: E402
 
 _FLOAT_CODES = "fd"
 
@@ -163,6 +166,13 @@ def _message_finite(m) -> bool:
     return all(_finite_value(getattr(m, n)) for n in m.get_fieldnames())
 
 
+def _message_state(m) -> str:
+    """A delivered message's type, header, frame bytes and fields (repr: NaN equals NaN)."""
+    h = m._header
+    return repr((m.get_type(), vars(h) if h is not None else None, bytes(m.get_msgbuf()),
+                 [getattr(m, n) for n in m._fieldnames]))
+
+
 def fuzz(frames: int, seed: int = 1, tick_every: int = 100, per_file: int = 10000, say=None) -> dict:
     """Run ``frames`` fuzzed frames; the counts (``failures`` must be 0)."""
     from sitl_ctl.link.decode import Decoder
@@ -183,7 +193,7 @@ def fuzz(frames: int, seed: int = 1, tick_every: int = 100, per_file: int = 1000
     known = np.array(sorted(mavlink.mavlink_map), dtype=np.int64)
     c = {"frames": 0, "parsed_messages": 0, "parser_exceptions": 0, "decoded_records": 0, "decoder_bad": 0,
          "ticks": 0, "tick_errors": 0, "sent_messages": 0, "tlog_files": 0, "tlog_messages": 0,
-         "tlog_bad_frames": 0, "failures": 0}
+         "tlog_bad_frames": 0, "parser_bad": 0, "failures": 0}
     failures: list[str] = []
 
     def fail(what: str) -> None:
@@ -191,8 +201,9 @@ def fuzz(frames: int, seed: int = 1, tick_every: int = 100, per_file: int = 1000
         if len(failures) < 20:
             failures.append(what)
 
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True
+    parser = StreamParser()
+    reference = mavlink.MAVLink(None)
+    reference.robust_parsing = True
     dec = Decoder()
     pipe = Pipeline(PipelineConfig(controller="two-step", trajectory="hover"))
     t = 0.0
@@ -206,13 +217,22 @@ def fuzz(frames: int, seed: int = 1, tick_every: int = 100, per_file: int = 1000
         frame = mutate(buf, floats, rng, known)
         c["frames"] += 1
         try:
-            msgs = parser.parse_buffer(frame) or []
-        except Exception:  # the Link counts these as rx_bad and goes on (connection.py)
-            c["parser_exceptions"] += 1
+            msgs = parser.feed(frame)
+        except Exception as exc:
+            fail(f"stream parser: {type(exc).__name__}: {exc}")
             msgs = []
+        try:
+            ref = [m for m in reference.parse_buffer(frame) or [] if m.get_type() != "BAD_DATA"]
+        except Exception:
+            c["parser_exceptions"] += 1
+            reference = mavlink.MAVLink(None)  # its buffer is in an unknown state: start again
+            reference.robust_parsing = True
+            parser = StreamParser(parser.decoder)
+            ref = msgs
+        if [_message_state(m) for m in msgs] != [_message_state(m) for m in ref]:
+            fail(f"stream parser and pymavlink differ on {bytes(frame).hex()}: "
+                 f"{[m.get_type() for m in msgs]} vs {[m.get_type() for m in ref]}")
         for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                continue
             c["parsed_messages"] += 1
             try:
                 recs = dec.decode(m, t)
@@ -262,6 +282,7 @@ def fuzz(frames: int, seed: int = 1, tick_every: int = 100, per_file: int = 1000
             next_say = time.monotonic() + 10.0
             say(f"  {k + 1} frames, {c['failures']} failures, {time.monotonic() - t0:.0f} s")
     c["decoder_bad"] = int(sum(dec.bad.values()))
+    c["parser_bad"] = parser.bad
     c["wall_s"] = round(time.monotonic() - t0, 1)
     c["failure_examples"] = failures
     return c
@@ -276,7 +297,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     c = fuzz(a.frames, a.seed, a.tick_every, a.per_file, say=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"fuzz_link: {c['frames']} fuzzed frames (seed {a.seed}) in {c['wall_s']} s")
-    for k in ("parsed_messages", "parser_exceptions", "decoded_records", "decoder_bad", "ticks", "tick_errors",
+    for k in ("parsed_messages", "parser_bad", "parser_exceptions", "decoded_records", "decoder_bad", "ticks", "tick_errors",
               "sent_messages", "tlog_files", "tlog_messages", "tlog_bad_frames", "failures"):
         print(f"  {k:18s} {c[k]}")
     for f in c["failure_examples"]:
