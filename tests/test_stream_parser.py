@@ -5,6 +5,7 @@ Every delivered message must equal pymavlink's attribute for attribute; the dama
 signing refusals must be counted alike."""
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -13,13 +14,18 @@ import pytest
 from sitl_ctl.link import framing
 from sitl_ctl.link.connection import _Codec
 from sitl_ctl.link.connection import mavlink as M
-from sitl_ctl.link.framing import StreamParser, x25crc
+from sitl_ctl.link.framing import StreamParser
 from sitl_ctl.link.signing import passphrase_to_key, signing_timestamp
 
 SITL_LOG = Path(__file__).parent / "data" / "arducopter_sitl_flight.tlog"
 KEY = passphrase_to_key("stream parser")
 OTHER = passphrase_to_key("not the key")
 UNKNOWN_ID = 0x7F00AB  # no dialect has it
+
+_spec = importlib.util.spec_from_file_location("fuzz_link", Path(__file__).parents[1] / "tools" / "fuzz_link.py")
+fuzz_link = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(fuzz_link)
+_fix_crc = fuzz_link._fix_crc  # a frame's CRC recomputed after a mutation
 
 
 class _RefCodec(_Codec):
@@ -146,17 +152,6 @@ def _corpus():
                          1, 2, 3, 4, 0, 0))
     out.append(bytes(unknown))
     return out
-
-
-def _fix_crc(f: bytearray) -> bytearray:
-    hdr = 10 if f[0] == 0xFD else 6
-    plen = f[1]
-    mid = (f[7] | f[8] << 8 | f[9] << 16) if f[0] == 0xFD else f[5]
-    cls = M.mavlink_map.get(mid)
-    if cls is not None and len(f) >= hdr + plen + 2:
-        crc = x25crc(bytes(f[1:hdr + plen]) + bytes((cls.crc_extra,)))
-        f[hdr + plen], f[hdr + plen + 1] = crc & 0xFF, crc >> 8
-    return f
 
 
 def fuzzed_stream(seed: int, frames: int) -> bytes:
