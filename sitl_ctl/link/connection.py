@@ -736,6 +736,7 @@ class Link:
         self._decoder = FrameDecoder(mavlink)
         # source -> parser; all judge signatures with self.mav (its signing state)
         self._parsers: dict = {None: StreamParser(self._decoder, self.mav)}
+        self._parsers[None].warm()  # the compiled scan loaded before the first message arrives
         self.lock_vehicle = bool(lock_vehicle)
         self.locked: tuple | None = None  # (source, system id, component id) of the vehicle
         self._dest = None  # where we send once locked (None: every peer)

@@ -286,6 +286,11 @@ class StreamParser:
         self.bad = 0
         self.rejected: list[tuple[str, int, int, int]] = []
 
+    def warm(self) -> None:
+        """Load the compiled scan now (numba's first call in a process takes most of a
+        second), not when the first frame arrives."""
+        k_stream(np.frombuffer(b"\x00", dtype=np.uint8), 0, self._extra, self._out)  # as feed calls it
+
     @property
     def pending(self) -> int:
         """Bytes of a partial frame kept for the next ``feed``."""
