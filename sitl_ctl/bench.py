@@ -262,7 +262,8 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
     out = {"what": "parse -> on_message -> tick -> pack, per control period", "rate_hz": rate_hz,
            "messages_per_tick": round(float(np.mean(n_msgs)), 2), **_stats_us(np.array(samples))}
     out["parts_median_us"] = {k: round(float(np.median(v)) / 1e3, 2) for k, v in parts.items()}
-    # the parser the link had before, on the same periods' bytes, for comparison
+    # the parser the link had before, on the same periods' bytes back to back (no pipeline
+    # in between, so with warmer caches than the tick's parse), for comparison
     ref = mavlink.MAVLink(None)
     ref.robust_parsing = True
     ref_ns = []
@@ -518,7 +519,7 @@ def format_table(r: dict) -> str:
             "tick")
         pm = t.get("parts_median_us", {})
         row("  parse / on_message / tick / pack", " / ".join(_fmt(pm.get(k)) for k in ("parse", "on_message", "tick", "encode")) + " µs")
-        row("  pymavlink's parse_buffer on the same bytes", f"{_fmt(t.get('pymavlink_parse_median_us'))} µs")
+        row("  pymavlink's parse_buffer, same bytes, back to back", f"{_fmt(t.get('pymavlink_parse_median_us'))} µs")
     s = r.get("sim", {})
     for mode in ("sampled", "continuous"):
         v = s.get(mode, {}) if not na(s) else s
