@@ -519,7 +519,7 @@ def format_table(r: dict) -> str:
             "tick")
         pm = t.get("parts_median_us", {})
         row("  parse / on_message / tick / pack", " / ".join(_fmt(pm.get(k)) for k in ("parse", "on_message", "tick", "encode")) + " µs")
-        row("  pymavlink's parse_buffer, same bytes, back to back", f"{_fmt(t.get('pymavlink_parse_median_us'))} µs")
+        row("  pymavlink parse, same bytes, back to back", f"{_fmt(t.get('pymavlink_parse_median_us'))} µs")
     s = r.get("sim", {})
     for mode in ("sampled", "continuous"):
         v = s.get(mode, {}) if not na(s) else s
