@@ -297,8 +297,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     c = fuzz(a.frames, a.seed, a.tick_every, a.per_file, say=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"fuzz_link: {c['frames']} fuzzed frames (seed {a.seed}) in {c['wall_s']} s")
-    for k in ("parsed_messages", "parser_bad", "parser_exceptions", "decoded_records", "decoder_bad", "ticks", "tick_errors",
-              "sent_messages", "tlog_files", "tlog_messages", "tlog_bad_frames", "failures"):
+    for k in ("parsed_messages", "parser_bad", "parser_exceptions", "decoded_records", "decoder_bad", "ticks",
+              "tick_errors", "sent_messages", "tlog_files", "tlog_messages", "tlog_bad_frames", "failures"):
         print(f"  {k:18s} {c[k]}")
     for f in c["failure_examples"]:
         print("  FAIL", f)
