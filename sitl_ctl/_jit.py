@@ -25,13 +25,11 @@ JIT_ENABLED = not _DISABLED
 def choose(compiled: bool) -> bool:
     """Compile the kernels (True) or run them interpreted (False), before any kernel module
     is imported; returns the choice in force. ``SITL_CTL_NO_JIT=1`` wins over True. Once a
-    kernel is defined the choice stands: asking for the other one then raises."""
+    kernel is defined the process keeps what it has (the same bits either way: only the
+    speed would differ), and that is what is returned."""
     global JIT_ENABLED
-    want = bool(compiled) and not _DISABLED
-    if _fixed and want != JIT_ENABLED:
-        raise RuntimeError("the kernels are already defined "
-                           f"({'compiled' if JIT_ENABLED else 'interpreted'}); choose before importing them")
-    JIT_ENABLED = want
+    if not _fixed:
+        JIT_ENABLED = bool(compiled) and not _DISABLED
     return JIT_ENABLED
 
 

@@ -42,9 +42,9 @@ def test_the_choice_is_made_before_the_kernels_and_interpreted_never_imports_num
                 "import sitl_ctl.control.two_step, sitl_ctl.replay.engine\n"
                 "assert 'numba' not in sys.modules\n"
                 "assert sitl_ctl.control.two_step.two_step_kernel.__class__.__name__ == 'function'\n"
-                "try:\n    _jit.choose(True)\nexcept RuntimeError as e:\n    print('refused:', e)\n")
+                "print('later:', _jit.choose(True))\n")  # too late: the process keeps what it has
     assert r.returncode == 0, r.stderr
-    assert "refused: the kernels are already defined (interpreted)" in r.stdout
+    assert "later: False" in r.stdout
 
 
 def test_no_jit_in_the_environment_wins():

@@ -24,6 +24,7 @@ RC_OVERRIDE_TIME and the motors then follow the radio's channels 9..12 (or none)
 from __future__ import annotations
 
 import math
+import time
 from typing import Callable, Mapping, Sequence
 
 from sitl_ctl.link.connection import Link, mavlink
@@ -92,11 +93,39 @@ async def set_int_params(link: Link, send: Callable, values: Mapping[str, float]
     return failed
 
 
+async def override_applied(link: Link, send: Callable, hold, hold_us: Sequence[float], timeout_s: float = 1.0,
+                           resend_s: float = 0.05) -> bool | None:
+    """Wait until the vehicle's RC_CHANNELS shows ``hold_us`` on RC 9..12, sending ``hold``
+    again every ``resend_s``: True once it does, False if RC_CHANNELS came but never showed
+    it, None if no RC_CHANNELS came at all (nothing to check against).
+
+    ArduPilot stores an override when the message arrives but passes it to ``radio_in`` --
+    what an RCIN output follows -- only at its next RC read, so a SERVOn_FUNCTION switch
+    taken in between would put that motor on the old RC 9..12 input (0: motor off) for a
+    loop or more. RC_CHANNELS reports ``radio_in``: seeing the hold there means the switch
+    is safe."""
+    want = [int(round(p)) for p in hold_us]
+    deadline = time.monotonic() + timeout_s
+    seen = False
+    while time.monotonic() < deadline:
+        m = await link.wait_for_async(lambda m: m.get_type() == "RC_CHANNELS", resend_s)
+        if m is not None:
+            seen = True
+            got = [int(getattr(m, f"chan{c}_raw")) for c in HANDOVER_CHANNELS]
+            if all(abs(g - w) <= 1 for g, w in zip(got, want)):
+                return True
+        send(hold)
+    return False if seen else None
+
+
 async def take_motors(link: Link, send: Callable, hold_us: Sequence[float]) -> list[str]:
-    """Outputs 1..4 onto RC 9..12, holding ``hold_us`` (motor 1..4) meanwhile; the
-    SERVOn_FUNCTION names the vehicle did not confirm (empty: all four switched)."""
+    """Outputs 1..4 onto RC 9..12, holding ``hold_us`` (motor 1..4) meanwhile; what the
+    vehicle did not confirm (empty: the hold applied, then all four switched). No output is
+    switched before the vehicle reports the hold on RC 9..12 (``override_applied``)."""
     hold = _override(link, hold_us)
     send(hold)
+    if await override_applied(link, send, hold, hold_us) is False:
+        return ["the hold override on RC 9..12 (RC_CHANNELS never showed it)"]
     return await set_int_params(link, send, handover_functions(), between=lambda: send(hold))
 
 
