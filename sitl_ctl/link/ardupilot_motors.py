@@ -11,9 +11,10 @@ and ALT_HOLD holding the altitude after.
 
     handover_plan      which SERVOn_FUNCTION to restore at release (None: the vehicle
                        already passes RC through on outputs 1..4 -- the user's own setup)
-    take_motors        an override at ``hold_us`` on RC 9..12 first, then SERVO1..4_FUNCTION
-                       = 59..62 one by one, the override sent again between them, so no
-                       output ever follows an RC input that carries no override
+    take_motors        an override at ``hold_us`` on RC 9..12 first, confirmed in the
+                       vehicle's RC_CHANNELS, then SERVO1..4_FUNCTION = 59..62 one by one,
+                       the override sent again between them, so no output ever follows an
+                       RC input that carries no override
     give_motors_back   SERVO1..4_FUNCTION restored (before our override is released: the
                        other order leaves the motors on the radio's RC 9..12 meanwhile)
 
