@@ -229,9 +229,13 @@ def lean_sticks(q_d, yaw_now_rad: float, angle_max_rad: float) -> tuple[float, f
     pitch_in = -atan(t_x) / A, roll_in = atan(t_y) / A. A desired axis at or past the
     horizontal leans the limit in its horizontal direction.
     """
-    zx, zy, zz = _axis_in_heading_frame(q_d, yaw_now_rad)
     a = min(float(angle_max_rad), math.radians(85.0))  # rc_input_to_roll_pitch's cap
-    lim = math.tan(a)
+    return _lean_from_axis(*_axis_in_heading_frame(q_d, yaw_now_rad), a, math.tan(a))
+
+
+def _lean_from_axis(zx: float, zy: float, zz: float, a: float, lim: float) -> tuple[float, float, float, float]:
+    """``lean_sticks`` from the axis in the heading frame, ``a`` the capped ANGLE_MAX and
+    ``lim`` = tan(a)."""
     if zz <= 1e-9:
         h = math.hypot(zx, zy)
         tx, ty = (-zx / h * lim, -zy / h * lim) if h > 0.0 else (0.0, 0.0)
@@ -390,35 +394,9 @@ class AnglesEncoder:
     def _encode(self, target_system: int, target_component: int, q_d, yaw_now_rad: float,
                 yaw_rate_rad_s: float | None):
         """``encode`` in Python: every input, and the errors."""
-        isfinite = math.isfinite
-        # -- _axis_in_heading_frame: z = R(Q_d)^T e3 (2.31), h = Rz(-yaw) z
-        w, x, y, z = (q_d.tolist() if isinstance(q_d, np.ndarray) and q_d.dtype.kind == "f"
-                      else (float(c) for c in q_d))
-        if not (isfinite(w) and isfinite(x) and isfinite(y) and isfinite(z) and isfinite(yaw_now_rad)):
-            _check_finite("q_d", w, x, y, z)
-            _check_finite("yaw", yaw_now_rad)
-        n = math.sqrt(w * w + x * x + y * y + z * z)
-        if n < 1e-6:
-            raise CommandError("q_d has zero norm")
-        w, x, y, z = w / n, x / n, y / n, z / n
-        bx = 2.0 * (x * z + w * y)
-        by = 2.0 * (y * z - w * x)
-        zz = 1.0 - 2.0 * (x * x + y * y)
-        c, s = math.cos(yaw_now_rad), math.sin(yaw_now_rad)
-        zx, zy = c * bx + s * by, -s * bx + c * by
-        # -- lean_sticks: t = -z_h[:2] / z_h[2], |t| <= tan(A), inverted through rc_input_to_roll_pitch
-        a, lim = self._a, self._lim
-        if zz <= 1e-9:
-            h = math.hypot(zx, zy)
-            tx, ty = (-zx / h * lim, -zy / h * lim) if h > 0.0 else (0.0, 0.0)
-        else:
-            tx, ty = -zx / zz, -zy / zz
-            h = math.hypot(tx, ty)
-            if h > lim:
-                tx, ty = tx * lim / h, ty * lim / h
-        pitch = -math.atan(tx)
-        roll = math.atan(math.cos(pitch) * ty)
-        sticks = [math.atan(ty) / a, -math.atan(tx) / a]
+        roll_in, pitch_in, roll, pitch = _lean_from_axis(*_axis_in_heading_frame(q_d, yaw_now_rad),
+                                                         self._a, self._lim)
+        sticks = [roll_in, pitch_in]
         if yaw_rate_rad_s is not None:
             _check_finite("yaw rate", yaw_rate_rad_s)
             # input_expo_inverse (ardupilot.py)
