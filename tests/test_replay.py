@@ -701,3 +701,17 @@ def test_replay_on_ecf_of_the_recorded_sitl_flight_meets_the_goals_against_simst
     assert res["config"]["sensor_timing"] == "ardupilot" and ours["n"] > 2000
     assert ours["roll_rms_deg"] <= 0.5 and ours["pitch_rms_deg"] <= 0.5 and ours["yaw_rms_deg"] <= 3.0
     assert ekf["yaw_rms_deg"] < 3.0 and acc["vs_autopilot"]["n"] > 2000
+
+
+def test_an_ecf_replay_gives_the_same_bits_every_time(tmp_path):
+    """The ECF's magnetic-model year comes from the log (its first stamp), never from the
+    clock while replaying: two replays of one log are equal column for column."""
+    from sitl_ctl.replay.engine import _log_year, replay_file, synthetic_tlog
+
+    path = tmp_path / "ap.tlog"
+    synthetic_tlog(path, 3.0)
+    runs = [replay_file(path, overrides={"estimator": "ecf"}, rate_hz=20.0, keep_log=True) for _ in range(2)]
+    assert runs[0]["config"]["mag_year"] == _log_year(path.read_bytes()) is not None
+    a, b = (r["_runlog"].arrays() for r in runs)
+    assert len(a["t_s"]) > 20 and set(a) == set(b)
+    assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a if a[k].dtype.kind == "f")

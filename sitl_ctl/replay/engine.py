@@ -287,6 +287,20 @@ def _f32(msg, mav):
 # ---------------------------------------------------------------------------------------
 
 
+def _log_year(data: bytes) -> float | None:
+    """The decimal year of a tlog's first stamp (Unix microseconds), or None if it does not
+    read as one (a damaged head: the estimator then takes the clock's year)."""
+    from sitl_ctl.estimation.magfield import decimal_year
+
+    if len(data) < 8:
+        return None
+    try:
+        year = decimal_year(int.from_bytes(data[:8], "big") / 1e6)
+    except (OverflowError, ValueError, OSError):
+        return None
+    return year if 1990.0 <= year <= 2100.0 else None
+
+
 def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None, ticks: str = "auto",
                 rate_hz: float | None = None, keep_log: bool = False, gap_s: float = 0.5,
                 clock_jump_s: float = 60.0, session: str | Path | None = None,
@@ -354,6 +368,8 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
     if rate_hz is not None:
         over["rate_hz"] = rate_hz
     cfg_all.update(over)
+    if cfg_all.get("estimator") == "ecf" and cfg_all.get("mag_year") is None:
+        cfg_all["mag_year"] = _log_year(data)  # a log without a session's year: the day it was flown
     try:
         config = PipelineConfig.from_dict(cfg_all)
         pipeline = Pipeline(config)

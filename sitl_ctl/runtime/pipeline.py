@@ -87,6 +87,11 @@ class PipelineConfig:
     # without a session the first IMU message in the log. The autopilot estimator's omega
     # takes SCALED_IMU under "auto".
     imu: str = "auto"
+    # The decimal year the ECF evaluates the World Magnetic Model on (its reference field).
+    # None: fixed when a session starts (the UTC clock then, recorded in session.json) or, in
+    # a replay of a log without one, from the log's first stamp -- never read from the clock
+    # while the pipeline runs, so a replay gives the same bits as the flight.
+    mag_year: float | None = None
 
     def __post_init__(self) -> None:
         OutputMode(self.output)
@@ -111,6 +116,8 @@ class PipelineConfig:
             raise ValueError(f"time_base must be 'wall' or 'lockstep', got {self.time_base!r}")
         if self.estimator not in ("autopilot", "ecf"):
             raise ValueError(f"estimator must be 'autopilot' or 'ecf', got {self.estimator!r}")
+        if self.mag_year is not None and not (math.isfinite(self.mag_year) and 1900.0 <= self.mag_year <= 2100.0):
+            raise ValueError(f"mag_year must be a decimal year, got {self.mag_year!r}")
         from sitl_ctl.runtime.loop import check_rate
 
         check_rate(self.rate_hz)
@@ -215,12 +222,12 @@ class AutopilotEstimator:
                             {"attitude": t_s - att.t_s, "local_position": t_s - pos.t_s})
 
 
-def _make_estimator(kind: str):
+def _make_estimator(kind: str, mag_year: float | None = None):
     if kind == "autopilot":
         return AutopilotEstimator()
-    from sitl_ctl.estimation.estimator import StateEstimator  # the ECF on SCALED_IMU
+    from sitl_ctl.estimation.estimator import EstimatorParams, StateEstimator  # the ECF on SCALED_IMU
 
-    return StateEstimator("ecf")
+    return StateEstimator("ecf", EstimatorParams(mag_year=mag_year))
 
 
 # ---------------------------------------------------------------------------------------
@@ -299,7 +306,7 @@ class Pipeline:
         self.mode = OutputMode(config.output)
         self.vehicle = vehicle if vehicle is not None else load_vehicle(config.vehicle)
         self.controller = controller if controller is not None else self._build_controller()
-        self.estimator = estimator if estimator is not None else _make_estimator(config.estimator)
+        self.estimator = estimator if estimator is not None else _make_estimator(config.estimator, config.mag_year)
         if reference is None and trajectory_kind(config.trajectory) is TrajectoryKind.STICKS:  # the pilot's (4.2.2)
             from sitl_ctl.control.stick_reference import StickReference
 

@@ -49,7 +49,7 @@ import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any, Callable
@@ -214,6 +214,10 @@ class Session:
     def __init__(self, opts: SessionOptions, link_factory=None) -> None:
         self.opts = opts
         self.cfg = opts.pipeline
+        if self.cfg.estimator == "ecf" and self.cfg.mag_year is None:  # the day of the flight, in session.json
+            from sitl_ctl.estimation.magfield import decimal_year
+
+            self.cfg = replace(self.cfg, mag_year=decimal_year(time.time()))
         self.mode = OutputMode(self.cfg.output)
         self.lockstep = self.cfg.time_base == "lockstep"
         self.phase = Phase.CONNECT
