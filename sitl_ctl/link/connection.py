@@ -38,7 +38,6 @@ boundary, losing at most the last 0.2 s.
 """
 from __future__ import annotations
 
-import asyncio
 import errno
 import hashlib
 import hmac
@@ -1044,6 +1043,8 @@ class Link:
 
     async def wait_for_async(self, pred: Callable, timeout_s: float, poll_s: float = 0.002):
         """``wait_for`` for use inside an event loop: polls without blocking it."""
+        import asyncio  # here: a replay, which never waits, need not import the event loop
+
         with self._waiting(pred) as w:
             deadline = time.monotonic() + timeout_s
             while w.msg is None:
