@@ -352,12 +352,12 @@ class AnglesEncoder:
     shortened to ANGLE_MAX), ``input_expo_inverse`` for the yaw rate, ``stick_pwm`` per
     channel (the constants of ``pwm_from_norm`` summed here as it sums them), each PWM
     clamped to 1000..2000 and every other channel "ignore": compiled (``_k_angles``) for
-    the common case, written out in Python (``_encode``) for the rest and where numba is
-    off. tests/test_pipeline_fast.py holds both to the straightforward code bit for bit.
+    the common case, by those functions themselves (``_encode``) for the rest and where
+    numba is off. tests/test_pipeline_fast.py holds both to the straightforward code bit for bit.
     StickMap guarantees the throttle channel is none of these, so it stays "ignore".
     """
 
-    __slots__ = ("stick_map", "_a", "_lim", "_rate_max", "_expo", "_chans", "_cals", "_P", "compiled")
+    __slots__ = ("stick_map", "_a", "_lim", "_rate_max", "_expo", "_chans", "_P", "compiled")
 
     def __init__(self, m: StickMap = StickMap(), compiled: bool = True) -> None:
         self.stick_map = m
@@ -366,12 +366,12 @@ class AnglesEncoder:
         self._rate_max = m.yaw_rate_max_rad_s
         self._expo = m.yaw_expo
         self._chans = tuple(_channel_ok(c) - 1 for c in (m.roll_channel, m.pitch_channel, m.yaw_channel))
-        # per stick (roll, pitch, yaw): reversed, pwm_from_norm's sums for u > 0 and u < 0, trim
-        self._cals = tuple((bool(c.reversed), c.trim_us + c.dz_us, c.max_us - c.trim_us - c.dz_us,
-                            c.trim_us - c.dz_us, c.trim_us - c.dz_us - c.min_us, c.trim_us)
-                           for c in (m.roll, m.pitch, m.yaw))
+        # per stick (roll, pitch, yaw), for _k_stick_pwm: reversed, pwm_from_norm's sums for
+        # u > 0 and u < 0, trim
+        cals = [(bool(c.reversed), c.trim_us + c.dz_us, c.max_us - c.trim_us - c.dz_us,
+                 c.trim_us - c.dz_us, c.trim_us - c.dz_us - c.min_us, c.trim_us) for c in (m.roll, m.pitch, m.yaw)]
         self._P = np.array([self._a, self._lim, self._rate_max, self._expo]
-                           + [float(v) for cal in self._cals for v in cal], dtype=float)
+                           + [float(v) for cal in cals for v in cal], dtype=float)
         self.compiled = bool(compiled) and JIT_ENABLED
 
     def encode(self, target_system: int, target_component: int, q_d, yaw_now_rad: float,
@@ -396,23 +396,14 @@ class AnglesEncoder:
         """``encode`` in Python: every input, and the errors."""
         roll_in, pitch_in, roll, pitch = _lean_from_axis(*_axis_in_heading_frame(q_d, yaw_now_rad),
                                                          self._a, self._lim)
-        sticks = [roll_in, pitch_in]
+        m = self.stick_map
+        sticks = [(roll_in, m.roll), (pitch_in, m.pitch)]
         if yaw_rate_rad_s is not None:
             _check_finite("yaw rate", yaw_rate_rad_s)
-            # input_expo_inverse (ardupilot.py)
-            yv = min(1.0, max(-1.0, yaw_rate_rad_s / self._rate_max))
-            e = self._expo
-            if e < 0.95:
-                d = (1.0 - e) + e * abs(yv)
-                yv = yv / d if d > 0.0 else 0.0
-            sticks.append(yv)
+            sticks.append((input_expo_inverse(yaw_rate_rad_s / self._rate_max, self._expo), m.yaw))
         fields = _IGNORE_FIELDS.copy()
-        for u, ch, (rev, up0, up1, dn0, dn1, trim) in zip(sticks, self._chans, self._cals):
-            # stick_pwm: pwm_from_norm (ardupilot.py), rounded
-            u = min(1.0, max(-1.0, u))
-            if rev:
-                u = -u
-            pwm = int(round(up0 + u * up1 if u > 0.0 else dn0 + u * dn1 if u < 0.0 else trim))
+        for (u, cal), ch in zip(sticks, self._chans):
+            pwm = stick_pwm(u, cal)
             # an int PWM inside 1000..2000 is its own field (_pwm_field would clamp and round it to itself)
             fields[ch] = pwm if 1000 <= pwm <= 2000 else _pwm_field(ch + 1, pwm)
         return _rc_message(int(target_system), int(target_component), fields), roll, pitch

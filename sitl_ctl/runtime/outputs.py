@@ -156,14 +156,9 @@ def angles_command(out: ControlOutput, state: VehicleState, cfg: AnglesSettings,
 
     ``encoder`` (an ``encode.AnglesEncoder`` of ``cfg.stick_map``) or ``stick_map`` when the
     caller has it already (the pipeline builds it once per settings rather than once per
-    tick). (phi, theta, psi) of (2.29) and the yaw rate are ``euler_of`` and
-    ``euler_yaw_rate``, written out."""
-    q0, q1, q2, q3 = _floats(state.q)
-    phi = math.atan2(2.0 * (q0 * q1 + q2 * q3), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
-    theta = math.asin(max(-1.0, min(1.0, 2.0 * (q0 * q2 - q3 * q1))))
-    psi = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
-    _, wq, wr = _floats(out.omega_cmd_rad_s)
-    yaw_rate = (wq * math.sin(phi) + wr * math.cos(phi)) / max(math.cos(theta), 1e-3)
+    tick)."""
+    phi, theta, psi = euler_of(state.q)
+    yaw_rate = euler_yaw_rate(out.omega_cmd_rad_s, phi, theta)
     if encoder is None:
         encoder = encode.AnglesEncoder(cfg.stick_map if stick_map is None else stick_map)
     # one lean_sticks: the message and the tilt it asks for (q_d and psi checked first)
