@@ -242,8 +242,9 @@ class AnchoredReference:
     """
 
     def __init__(self, base, p0_ned_m: np.ndarray, yaw0_rad: float, t0_s: float) -> None:
-        from sitl_ctl.control.reference import TableReference
+        from sitl_ctl.control.reference import TableReference, _sample_from
 
+        self._sample_from = _sample_from
         self.base = base
         s0 = base.sample(0.0)
         self._dp = np.asarray(p0_ned_m, dtype=float) - s0.p
@@ -259,9 +260,10 @@ class AnchoredReference:
             s = self.base.sample(t - self.t0_s)
             return ReferenceSample(t, s.p + self._dp, s.v, s.a, s.j, s.s,
                                    float(s.yaw_rad) + self._dyaw, s.yaw_rate_rad_s, s.yaw_acc_rad_s2)
-        d = table(t - self.t0_s)  # = base.sample's numbers, as reference._sample_from reads them
-        return ReferenceSample(t, d[0, :3] + self._dp, d[1, :3], d[2, :3], d[3, :3], d[4, :3],
-                               float(d[0, 3]) + self._dyaw, float(d[1, 3]), float(d[2, 3]))
+        d = table(t - self.t0_s)  # a new table per call: shifted in place
+        d[0, :3] += self._dp
+        d[0, 3] += self._dyaw
+        return self._sample_from(t, d)
 
 
 # ---------------------------------------------------------------------------------------
