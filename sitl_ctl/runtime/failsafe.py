@@ -29,7 +29,6 @@ setpoint shows there as values none of ours held.
 from __future__ import annotations
 
 import math
-import operator
 import threading
 import time
 from collections import deque
@@ -309,8 +308,6 @@ class ForeignTargetWatch:
     def __init__(self, fields: Sequence[str] = THRUST, window: int = 25, strikes: int = 3, reports: int = 5,
                  grace_reports: int = 10, tol: float = 1e-4) -> None:
         self.fields = tuple(fields)
-        self._get = operator.attrgetter(*self.fields) if len(self.fields) > 1 else (
-            lambda m, _a=operator.attrgetter(self.fields[0]): (_a(m),))
         self._ignore_mask = sum(_IGNORE_BIT[f] for f in self.fields)
         self.tol = float(tol)
         self.strikes = int(strikes)
@@ -319,9 +316,12 @@ class ForeignTargetWatch:
         self._grace = int(grace_reports)
         self._recent: deque[bool] = deque(maxlen=int(reports))
 
+    def _values(self, msg) -> tuple[float, ...]:
+        return tuple(float(getattr(msg, f)) for f in self.fields)
+
     def sent_message(self, msg) -> None:
         if msg.get_type() == "SET_ATTITUDE_TARGET" and not msg.type_mask & self._ignore_mask:
-            self._sent.append(tuple(float(v) for v in self._get(msg)))
+            self._sent.append(self._values(msg))
 
     def _ours(self, values: tuple[float, ...]) -> bool:
         tol = self.tol
@@ -330,7 +330,7 @@ class ForeignTargetWatch:
     def seen_message(self, msg) -> str | None:
         if msg.get_type() != "ATTITUDE_TARGET" or not self._sent:
             return None
-        values = tuple(float(v) for v in self._get(msg))
+        values = self._values(msg)
         foreign = not (all(math.isfinite(v) for v in values) and self._ours(values))
         if not self._armed:
             self._grace -= 1
