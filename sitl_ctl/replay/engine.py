@@ -216,7 +216,7 @@ def consumed_types(dialect=None) -> set[str]:
     decodes exactly what the live pipeline would use and only CRC-checks the rest. A
     pipeline that declares ``CONSUMED_TYPES`` itself is taken at its word (plus ours).
     """
-    from sitl_ctl.replay.tlog import _Decoder, default_dialect
+    from sitl_ctl.link.framing import FrameDecoder, default_dialect
     from sitl_ctl.runtime import pipeline as pl
 
     ours = set(COMMAND_TYPES)
@@ -224,7 +224,7 @@ def consumed_types(dialect=None) -> set[str]:
     if declared is not None:
         return set(declared) | ours
     d = dialect or default_dialect()
-    dec = _Decoder(d)
+    dec = FrameDecoder(d)
     found = set(ours)
     for mid, cls in d.mavlink_map.items():
         frame = bytes((0xFD, 0, 0, 0, 0, 1, 1, mid & 0xFF, (mid >> 8) & 0xFF, mid >> 16, 0, 0))

@@ -64,7 +64,6 @@ from sitl_ctl.link.framing import (HEADER_V1, HEADER_V2, IFLAG_SIGNED, MAGIC_V1,
 RESYNC_WINDOW_S = 3 * 24 * 3600.0  # as pymavlink's mavlogfile.scan_timestamp
 CLOCK_STEP_RECORDS = 8  # late records in a stream-like row that make a backward clock step
 _TS = struct.Struct(">Q")
-_Decoder = FrameDecoder  # the frame decoder, shared with the live link
 
 
 @dataclass
@@ -173,7 +172,7 @@ class TlogReader:
             self.path = Path(path)
             self.buf = self.path.read_bytes()
         self.dialect = dialect or default_dialect()
-        self._dec = _Decoder(self.dialect)
+        self._dec = FrameDecoder(self.dialect)
         if types is None:
             self._want = set(self._dec.crc_extra)
         else:
