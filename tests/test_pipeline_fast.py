@@ -104,9 +104,9 @@ def test_angles_override_bytes_equal_the_constructor_over_random_commands():
 
 
 def test_compiled_angles_encoder_equals_the_python_one_bit_for_bit():
-    """``_k_angles`` (numba) against ``AnglesEncoder._encode`` (Python) on the same inputs:
-    the same message and tilt; the compiled path taken inside ANGLE_MAX, the Python one past
-    it, at its edge, and for what must be refused."""
+    """``_k_sticks`` (numba) against ``AnglesEncoder._encode`` (Python) on the same inputs:
+    the same message and tilt, inside ANGLE_MAX, at its edge and past it (shortened); the
+    Python path taken only for what must be refused."""
     from sitl_ctl._jit import JIT_ENABLED
 
     rng = np.random.default_rng(61)
@@ -128,14 +128,14 @@ def test_compiled_angles_encoder_equals_the_python_one_bit_for_bit():
         if k % 11 == 0:
             q_d = q_d * float(rng.uniform(0.5, 2.0))
         yaw_rate = None if k % 5 == 0 else float(rng.normal(0.0, 3.0))
-        ok = encode._k_angles(q_d, yaw, 0.0 if yaw_rate is None else yaw_rate, yaw_rate is not None, fast._P)[0]
+        ok = encode._k_sticks(q_d, yaw, 0.0 if yaw_rate is None else yaw_rate, yaw_rate is not None, fast._P)[0]
         taken[bool(ok)] += 1
         ours, roll, pitch = fast.encode(1, 1, q_d, yaw, yaw_rate)
         ref, roll_p, pitch_p = plain.encode(1, 1, q_d, yaw, yaw_rate)
         pk.same(ours, ref)
         assert (roll, pitch) == (roll_p, pitch_p)
     assert fast.compiled == JIT_ENABLED
-    assert taken[True] > 5000 and taken[False] > 3000
+    assert taken[True] == 20000  # every finite input, ANGLE_MAX's edge and past it included
     for bad in ([math.nan, 0, 0, 0], [0.0, 0.0, 0.0, 0.0]):  # the Python path refuses them
         with pytest.raises(encode.CommandError):
             encode.AnglesEncoder().encode(1, 1, np.array(bad, dtype=float), 0.0, 0.1)
@@ -144,6 +144,39 @@ def test_compiled_angles_encoder_equals_the_python_one_bit_for_bit():
         1, 1, huge, 0.0, 0.1)
     pk.same(ours[0], ref[0])
     assert ours[1:] == ref[1:]
+
+
+def test_compiled_angles_from_the_attitude_equal_the_python_steps():
+    """``AnglesEncoder.encode_attitude`` (heading and yaw rate from Q in ``_k_angles``)
+    against ``angles_command``'s Python steps: ``euler_of``, ``euler_yaw_rate``, ``encode``
+    -- the same message, tilt and yaw rate, bit for bit, near gimbal lock too."""
+    from sitl_ctl._jit import JIT_ENABLED
+
+    rng = np.random.default_rng(62)
+    pk = _Packers()
+    maps = [encode.StickMap()] + [_random_stick_map(rng) for _ in range(20)]
+    taken = 0
+    for k in range(10000):
+        m = maps[k % len(maps)]
+        fast, plain = encode.AnglesEncoder(m), encode.AnglesEncoder(m, compiled=False)
+        pitch = float(rng.choice([rng.normal(0.0, 0.3), math.pi / 2 - 10.0 ** -rng.uniform(1, 9)]))
+        q = np.asarray(euler_to_q(float(rng.normal(0.0, 0.4)), pitch, float(rng.uniform(-4, 4))), dtype=float)
+        q_d = np.asarray(euler_to_q(*rng.normal(0.0, 0.6, 2), float(rng.uniform(-4, 4))), dtype=float)
+        omega = rng.normal(0.0, 2.0, 3)
+        yaw_control = k % 3 != 0
+        got = fast.encode_attitude(1, 1, q_d, q, omega, yaw_control)
+        phi, theta, psi = o.euler_of(q)
+        yaw_rate = o.euler_yaw_rate(omega, phi, theta)
+        if got is None:  # numba off, or a yaw rate out of the kernel's range (at gimbal lock)
+            assert not JIT_ENABLED or abs(yaw_rate) > encode._K_INPUT_MAX
+            continue
+        taken += 1
+        ref, roll, pitch_d = plain.encode(1, 1, q_d, psi, yaw_rate if yaw_control else None)
+        pk.same(got[0], ref)
+        assert got[1:] == (roll, pitch_d, yaw_rate)
+    assert taken > (6000 if JIT_ENABLED else -1)
+    assert encode.AnglesEncoder().encode_attitude(1, 1, np.array([math.nan, 0, 0, 1.0]), np.array([1.0, 0, 0, 0]),
+                                                  np.zeros(3), True) is None  # left to the Python steps
 
 
 def encode_tilt(q_heading, tilt, direction, yaw):

@@ -33,6 +33,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from sitl_ctl._jit import JIT_ENABLED, jit
+from sitl_ctl.frames import q_to_euler
 from sitl_ctl.link.ardupilot import (
     RC_IGNORE,
     RC_IGNORE_HIGH,
@@ -236,12 +237,14 @@ def lean_sticks(q_d, yaw_now_rad: float, angle_max_rad: float) -> tuple[float, f
 def _lean_from_axis(zx: float, zy: float, zz: float, a: float, lim: float) -> tuple[float, float, float, float]:
     """``lean_sticks`` from the axis in the heading frame, ``a`` the capped ANGLE_MAX and
     ``lim`` = tan(a)."""
+    # |t| as the square root of the sum of squares (correctly rounded in CPython and in
+    # numba alike, unlike math.hypot's last bit), so that _k_sticks gives these bits
     if zz <= 1e-9:
-        h = math.hypot(zx, zy)
+        h = math.sqrt(zx * zx + zy * zy)
         tx, ty = (-zx / h * lim, -zy / h * lim) if h > 0.0 else (0.0, 0.0)
     else:
         tx, ty = -zx / zz, -zy / zz
-        h = math.hypot(tx, ty)
+        h = math.sqrt(tx * tx + ty * ty)
         if h > lim:
             tx, ty = tx * lim / h, ty * lim / h
     pitch = -math.atan(tx)
@@ -276,21 +279,18 @@ def angles_override_lean(target_system: int, target_component: int, q_d, yaw_now
 
 
 # The compiled angles encoder takes only inputs whose every intermediate is finite and far
-# from overflow; anything else (and a tilt at or past ANGLE_MAX) goes the Python way.
+# from overflow; anything else goes the Python way (which raises CommandError where it must).
 _K_INPUT_MAX = 1.0e3
-# |t|^2 below lim^2 (1 - this) is inside ANGLE_MAX whatever the last bit of math.hypot
-# (CPython's own algorithm, within 1 ulp; numba's is the C library's): no shortening.
-_K_CLIP_MARGIN = 1.0e-9
 
 
 @jit
-def _k_angles(q_d, yaw_now, yaw_rate, has_yaw, P):
+def _k_sticks(q_d, yaw_now, yaw_rate, has_yaw, P):
     """AnglesEncoder's sticks, compiled: (ok, roll_rad, pitch_rad, pwm_roll, pwm_pitch, pwm_yaw).
 
     ok = False leaves the command to ``AnglesEncoder._encode`` (the same steps in Python,
-    which also raises CommandError): an input outside _K_INPUT_MAX, |Q_d| < 1e-6, or a tilt
-    that ANGLE_MAX shortens. P = [A, tan(A), yaw rate max, yaw expo, then per stick (roll,
-    pitch, yaw) reversed, trim + dz, max - trim - dz, trim - dz, trim - dz - min, trim].
+    which also raises CommandError): an input outside _K_INPUT_MAX or |Q_d| < 1e-6.
+    P = [A, tan(A), yaw rate max, yaw expo, then per stick (roll, pitch, yaw) reversed,
+    trim + dz, max - trim - dz, trim - dz, trim - dz - min, trim].
     """
     big = _K_INPUT_MAX
     w, x, y, z = q_d[0], q_d[1], q_d[2], q_d[3]
@@ -308,11 +308,18 @@ def _k_angles(q_d, yaw_now, yaw_rate, has_yaw, P):
     c, s = math.cos(yaw_now), math.sin(yaw_now)
     zx, zy = c * bx + s * by, -s * bx + c * by
     a, lim = P[0], P[1]
+    # _lean_from_axis: t shortened to ANGLE_MAX keeping its direction
     if zz <= 1e-9:
-        return False, 0.0, 0.0, 0, 0, 0
-    tx, ty = -zx / zz, -zy / zz
-    if not tx * tx + ty * ty < lim * lim * (1.0 - _K_CLIP_MARGIN):
-        return False, 0.0, 0.0, 0, 0, 0
+        h = math.sqrt(zx * zx + zy * zy)
+        if h > 0.0:
+            tx, ty = -zx / h * lim, -zy / h * lim
+        else:
+            tx, ty = 0.0, 0.0
+    else:
+        tx, ty = -zx / zz, -zy / zz
+        h = math.sqrt(tx * tx + ty * ty)
+        if h > lim:
+            tx, ty = tx * lim / h, ty * lim / h
     # rc_input_to_roll_pitch inverted (lean_sticks)
     pitch = -math.atan(tx)
     roll = math.atan(math.cos(pitch) * ty)
@@ -326,6 +333,22 @@ def _k_angles(q_d, yaw_now, yaw_rate, has_yaw, P):
             u_yaw = u_yaw / d if d > 0.0 else 0.0
     return (True, roll, pitch, _k_stick_pwm(u_roll, P, 4), _k_stick_pwm(u_pitch, P, 10),
             _k_stick_pwm(u_yaw, P, 16))
+
+
+@jit
+def _k_angles(q_d, q, omega_cmd, has_yaw, P):
+    """The angles command from the vehicle's attitude Q: its heading psi and the yaw rate
+    psi' of the commanded body rates, (2.29) (``outputs.euler_of``, ``euler_yaw_rate``),
+    then ``_k_sticks``: (ok, roll_rad, pitch_rad, yaw_rate, pwm_roll, pwm_pitch, pwm_yaw)."""
+    big = _K_INPUT_MAX
+    if not (abs(q[0]) <= big and abs(q[1]) <= big and abs(q[2]) <= big and abs(q[3]) <= big
+            and abs(omega_cmd[1]) <= big and abs(omega_cmd[2]) <= big):
+        return False, 0.0, 0.0, 0.0, 0, 0, 0
+    e = q_to_euler(q)
+    phi, theta = e[0], e[1]
+    yaw_rate = (omega_cmd[1] * math.sin(phi) + omega_cmd[2] * math.cos(phi)) / max(math.cos(theta), 1e-3)
+    ok, roll, pitch, pr, pp, py = _k_sticks(q_d, e[2], yaw_rate, has_yaw, P)
+    return ok, roll, pitch, yaw_rate, pr, pp, py
 
 
 @jit
@@ -351,8 +374,8 @@ class AnglesEncoder:
     operations -- ``lean_sticks`` (the thrust axis of Q_d (2.31) in the heading frame,
     shortened to ANGLE_MAX), ``input_expo_inverse`` for the yaw rate, ``stick_pwm`` per
     channel (the constants of ``pwm_from_norm`` summed here as it sums them), each PWM
-    clamped to 1000..2000 and every other channel "ignore": compiled (``_k_angles``) for
-    the common case, by those functions themselves (``_encode``) for the rest and where
+    clamped to 1000..2000 and every other channel "ignore": compiled (``_k_sticks``; with
+    the heading and yaw rate from the attitude, ``_k_angles``) for the common case, by those functions themselves (``_encode``) for the rest and where
     numba is off. tests/test_pipeline_fast.py holds both to the straightforward code bit for bit.
     StickMap guarantees the throttle channel is none of these, so it stays "ignore".
     """
@@ -379,17 +402,36 @@ class AnglesEncoder:
         """(RC_CHANNELS_OVERRIDE, roll_rad, pitch_rad); CommandError on anything non-finite."""
         if self.compiled and type(q_d) is np.ndarray and q_d.dtype == np.float64 and q_d.shape == (4,):
             has_yaw = yaw_rate_rad_s is not None
-            ok, roll, pitch, pr, pp, py = _k_angles(q_d, float(yaw_now_rad),
+            ok, roll, pitch, pr, pp, py = _k_sticks(q_d, float(yaw_now_rad),
                                                     float(yaw_rate_rad_s) if has_yaw else 0.0, has_yaw, self._P)
             if ok:
-                fields = _IGNORE_FIELDS.copy()
-                ch = self._chans
-                fields[ch[0]] = pr
-                fields[ch[1]] = pp
-                if has_yaw:
-                    fields[ch[2]] = py
-                return _rc_message(int(target_system), int(target_component), fields), roll, pitch
+                return self._message(target_system, target_component, pr, pp, py if has_yaw else None), roll, pitch
         return self._encode(target_system, target_component, q_d, yaw_now_rad, yaw_rate_rad_s)
+
+    def encode_attitude(self, target_system: int, target_component: int, q_d, q, omega_cmd, yaw_control: bool):
+        """``encode`` at the heading of the vehicle's attitude ``q`` with the yaw rate psi' of
+        the commanded body rates ``omega_cmd`` (2.29), both computed in the same kernel:
+        (RC_CHANNELS_OVERRIDE, roll_rad, pitch_rad, yaw_rate), or None where the compiled
+        path does not take the inputs (the caller then takes the steps in Python)."""
+        if not (self.compiled and type(q_d) is np.ndarray and q_d.dtype == np.float64 and q_d.shape == (4,)
+                and type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (4,)
+                and type(omega_cmd) is np.ndarray and omega_cmd.dtype == np.float64 and omega_cmd.shape == (3,)):
+            return None
+        ok, roll, pitch, yaw_rate, pr, pp, py = _k_angles(q_d, q, omega_cmd, yaw_control, self._P)
+        if not ok:
+            return None
+        return (self._message(target_system, target_component, pr, pp, py if yaw_control else None),
+                roll, pitch, yaw_rate)
+
+    def _message(self, target_system: int, target_component: int, pwm_roll: int, pwm_pitch: int,
+                 pwm_yaw: int | None):
+        fields = _IGNORE_FIELDS.copy()
+        ch = self._chans
+        fields[ch[0]] = pwm_roll
+        fields[ch[1]] = pwm_pitch
+        if pwm_yaw is not None:
+            fields[ch[2]] = pwm_yaw
+        return _rc_message(int(target_system), int(target_component), fields)
 
     def _encode(self, target_system: int, target_component: int, q_d, yaw_now_rad: float,
                 yaw_rate_rad_s: float | None):

@@ -157,13 +157,18 @@ def angles_command(out: ControlOutput, state: VehicleState, cfg: AnglesSettings,
     ``encoder`` (an ``encode.AnglesEncoder`` of ``cfg.stick_map``) or ``stick_map`` when the
     caller has it already (the pipeline builds it once per settings rather than once per
     tick)."""
-    phi, theta, psi = euler_of(state.q)
-    yaw_rate = euler_yaw_rate(out.omega_cmd_rad_s, phi, theta)
     if encoder is None:
         encoder = encode.AnglesEncoder(cfg.stick_map if stick_map is None else stick_map)
-    # one lean_sticks: the message and the tilt it asks for (q_d and psi checked first)
-    msg, roll, pitch = encoder.encode(target_system, target_component, out.q_d, psi,
-                                      yaw_rate if cfg.yaw_control else None)
+    fast = encoder.encode_attitude(target_system, target_component, out.q_d, state.q, out.omega_cmd_rad_s,
+                                   cfg.yaw_control)
+    if fast is not None:  # compiled: the steps below in one kernel, the same bits
+        msg, roll, pitch, yaw_rate = fast
+    else:
+        phi, theta, psi = euler_of(state.q)
+        yaw_rate = euler_yaw_rate(out.omega_cmd_rad_s, phi, theta)
+        # one lean_sticks: the message and the tilt it asks for (q_d and psi checked first)
+        msg, roll, pitch = encoder.encode(target_system, target_component, out.q_d, psi,
+                                          yaw_rate if cfg.yaw_control else None)
     return msg, {"cmd.roll_rad": roll, "cmd.pitch_rad": pitch, "cmd.yaw_rate_rad_s": yaw_rate}
 
 
