@@ -239,6 +239,8 @@ def test_all_finite_is_np_all_isfinite():
         assert _all_finite(*arrs) is want
     assert _all_finite([1.0, 2.0], (3.0,)) and not _all_finite([1.0, math.nan])
     assert _all_finite(np.ones((2, 2))) and not _all_finite(np.array([[1.0], [math.inf]]))
+    assert _all_finite(np.array([1e308, 1e308]), [1e308])  # finite values whose sum overflows
+    assert not _all_finite([math.inf, -math.inf]) and not _all_finite(np.array([1e308, 1e308]), [math.nan])
 
 
 def test_autopilot_estimator_q_is_the_linalg_norm_quotient_bit_for_bit():

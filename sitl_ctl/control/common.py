@@ -26,7 +26,8 @@ How a controller is laid out (two_step.py, four_step.py, cascade.py, se3.py):
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from collections.abc import Mapping
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -34,7 +35,7 @@ from sitl_ctl._jit import JIT_ENABLED, jit
 from sitl_ctl.control.registry import Derivatives, YawMode
 from sitl_ctl.params import ParamError
 
-__all__ = ["YawMode", "Derivatives", "yaw_mode_of", "derivatives_of", "Inputs", "thrust_arg", "LEVEL_Q",
+__all__ = ["LazyInternals", "YawMode", "Derivatives", "yaw_mode_of", "derivatives_of", "Inputs", "thrust_arg", "LEVEL_Q",
            "record_dtype"]
 
 LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
@@ -83,6 +84,38 @@ def unit_q(q):
     multiplies by 1/||Q|| and guards zero, so its last bits differ)."""
     qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     return np.array([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn])
+
+
+class LazyInternals(Mapping):
+    """A controller's ``ControlOutput.internals`` (errors, estimates, flags, read from the
+    kernel's fresh output record) built when first read -- by a log row or a plot -- rather
+    than at every step: a replay that keeps no log never reads them. ``build`` returns the
+    dict; the record it reads is the step's own, never written again."""
+
+    __slots__ = ("_build", "_d")
+
+    def __init__(self, build: Callable[[], dict]) -> None:
+        self._build = build
+        self._d = None
+
+    def _dict(self) -> dict:
+        d = self._d
+        if d is None:
+            d = self._d = self._build()
+            self._build = None
+        return d
+
+    def __getitem__(self, key):
+        return self._dict()[key]
+
+    def __iter__(self):
+        return iter(self._dict())
+
+    def __len__(self) -> int:
+        return len(self._dict())
+
+    def __repr__(self) -> str:
+        return f"LazyInternals({self._dict()!r})"
 
 
 class FieldRecord(np.record):

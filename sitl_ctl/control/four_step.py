@@ -86,8 +86,8 @@ import numpy as np
 from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as att
 from sitl_ctl.control import nn
-from sitl_ctl.control.common import (Derivatives, Inputs, ThetaInMemory, YawMode, derivatives_of, record_dtype,
-                                     thrust_arg, unit_q, yaw_mode_of)
+from sitl_ctl.control.common import (Derivatives, Inputs, LazyInternals, ThetaInMemory, YawMode, derivatives_of,
+                                     record_dtype, thrust_arg, unit_q, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr, qmul
@@ -737,6 +737,11 @@ class FourStepController(ThetaInMemory):
             return ControlOutput(float(t_s) if math.isfinite(t_s) else 0.0, float(r["thrust_n"]),
                                  r["torque_nm"], r["q_d"], r["omega_alpha"], r["mu_d"],
                                  {"invalid_input": 1.0})
+        return ControlOutput(t_s, float(r["thrust_n"]), r["torque_nm"], r["q_d"], r["omega_alpha"],
+                             r["mu_d"], LazyInternals(lambda: self._internals(r)))
+
+    def _internals(self, r: np.ndarray) -> dict:
+        """What ``ControlOutput.internals`` holds for the (valid) step whose record is ``r``."""
         th = r["theta"]
         internals = {
             "e1": r["e1"], "e2": r["e2"], "q_e": r["q_e"], "omega_e": r["omega_e"],
@@ -750,8 +755,7 @@ class FourStepController(ThetaInMemory):
         }
         if self.gains.force:
             internals["d_hat"] = th[THETA_SIZE:FORCE_THETA_SIZE]
-        return ControlOutput(t_s, float(r["thrust_n"]), r["torque_nm"], r["q_d"], r["omega_alpha"],
-                             r["mu_d"], internals)
+        return internals
 
 
 def build(vehicle: VehicleParams, gains: Mapping, options: ControllerOptions = ControllerOptions()) -> FourStepController:

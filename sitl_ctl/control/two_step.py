@@ -73,8 +73,8 @@ import numpy as np
 from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as _att
 from sitl_ctl.control.attitude import desired_attitude_kernel, h_jet, kbar, kbar_dot
-from sitl_ctl.control.common import (Derivatives, Inputs, ThetaInMemory, YawMode, derivatives_of, record_dtype,
-                                     thrust_arg, unit_q, yaw_mode_of)
+from sitl_ctl.control.common import (Derivatives, Inputs, LazyInternals, ThetaInMemory, YawMode, derivatives_of,
+                                     record_dtype, thrust_arg, unit_q, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr
@@ -601,6 +601,13 @@ class TwoStepController(ThetaInMemory):
     def _output(self, t_s: float, o: np.ndarray) -> ControlOutput:
         r = o.reshape(())  # 0-d: r[name] is the field itself, a view
         invalid = float(r["invalid_input"])
+        if invalid:
+            self.last_invalid_reason = REASONS[int(r["reason"])]
+        return ControlOutput(t_s, float(r["thrust_n"]), r["torque_nm"], r["q_d"], r["omega_alpha"],
+                             r["mu_d"], LazyInternals(lambda: self._internals(r, invalid)))
+
+    def _internals(self, r: np.ndarray, invalid: float) -> dict:
+        """What ``ControlOutput.internals`` holds for the step whose record is ``r``."""
         th = r["theta"][:self.n_theta]
         internals = {
             "e1": r["e1"],
@@ -620,14 +627,10 @@ class TwoStepController(ThetaInMemory):
         }
         if self.n_theta == 9:  # theta ends with d^ when gains.force (read once, not per step)
             internals["d_hat"] = th[6:9]
-        if invalid:
-            self.last_invalid_reason = REASONS[int(r["reason"])]
-        elif self.true_inertia is not None:
+        if not invalid and self.true_inertia is not None:
             internals["V"] = float(lyapunov_kernel(r["e1"], r["e2"], r["q_e"], r["omega_e"], th,
                                                    self._P[0], np.asarray(self.true_inertia, float)))
-        omega_alpha = r["omega_alpha"]
-        return ControlOutput(t_s, float(r["thrust_n"]), r["torque_nm"], r["q_d"], omega_alpha,
-                             r["mu_d"], internals)
+        return internals
 
 
 def build(vehicle: VehicleParams, gains_mapping, options: ControllerOptions = ControllerOptions()):

@@ -686,14 +686,15 @@ _F64 = np.dtype(np.float64)
 
 
 def _all_finite(*arrays) -> bool:
-    """np.all(np.isfinite(a)) for each small vector, in scalar checks (a tenth of the cost)."""
+    """np.all(np.isfinite(a)) for each small vector, in scalar code. A sum of finite floats
+    is finite unless it overflows, and one NaN or infinity makes it NaN or infinite: a
+    finite sum answers True at once; otherwise each value is looked at."""
+    vals = [v for a in arrays
+            for v in (a.ravel().tolist() if isinstance(a, np.ndarray) else np.asarray(a, dtype=float).ravel().tolist())]
+    if math.isfinite(sum(vals)):
+        return True
     isfinite = math.isfinite
-    for a in arrays:
-        vals = a.ravel().tolist() if isinstance(a, np.ndarray) else np.asarray(a, dtype=float).ravel().tolist()
-        for v in vals:
-            if not isfinite(v):
-                return False
-    return True
+    return all(isfinite(v) for v in vals)
 
 
 def _ignore(_r) -> None:
