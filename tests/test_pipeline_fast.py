@@ -265,7 +265,7 @@ def _ref_row(pipe, res, extra) -> dict:
         row[f"age.{k}_s"] = v
     for k, v in out.internals.items():
         try:
-            arr = np.asarray(v, dtype=float)
+            arr = v if type(v) is float else np.asarray(v, dtype=float)
         except (TypeError, ValueError):
             continue
         row[k if k.startswith("ctl.") else f"ctl.{k}"] = arr

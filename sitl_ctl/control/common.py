@@ -114,6 +114,22 @@ class LazyInternals(Mapping):
     def __len__(self) -> int:
         return len(self._dict())
 
+    # the dict's own views and lookups (Mapping's generic ones call __getitem__ per key)
+    def items(self):
+        return self._dict().items()
+
+    def keys(self):
+        return self._dict().keys()
+
+    def values(self):
+        return self._dict().values()
+
+    def get(self, key, default=None):
+        return self._dict().get(key, default)
+
+    def __contains__(self, key) -> bool:
+        return key in self._dict()
+
     def __repr__(self) -> str:
         return f"LazyInternals({self._dict()!r})"
 

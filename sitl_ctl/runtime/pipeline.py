@@ -36,6 +36,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from sitl_ctl.control.registry import TrajectoryKind, trajectory_kind
+from sitl_ctl.frames import q_to_euler
 from sitl_ctl.link.encode import CommandError
 from sitl_ctl.records import (AttitudeSample, ControlOutput, GpsSample, ImuSample, LocalPositionSample,
                               MagSample, RcSample, ReferenceSample, VehicleState)
@@ -645,7 +646,7 @@ class Pipeline:
             "t_s": t,
             "t_vehicle_s": self.t_vehicle_s,
             "p_ned_m": state.p_ned_m, "v_ned_m_s": state.v_ned_m_s, "q": state.q, "omega_rad_s": state.omega_rad_s,
-            "euler_rad": np.array(out_mod.euler_of(state.q)),
+            "euler_rad": q_to_euler(state.q),  # (2.29), a new array
             "p_d": ref.p, "v_d": ref.v, "a_d": ref.a, "yaw_d_rad": ref.yaw_rad,
             "q_d": out.q_d, "mu_d_m_s2": out.mu_d_m_s2, "thrust_n": out.thrust_n, "torque_nm": out.torque_nm,
             "omega_cmd_rad_s": out.omega_cmd_rad_s, "saturated": saturated,
@@ -660,8 +661,9 @@ class Pipeline:
         keys = self._ctl_keys
         ndarray = np.ndarray
         for k, v in out.internals.items():
-            # a float64 array is what np.asarray(v, dtype=float) returns for it: v itself
-            if type(v) is ndarray and (v.dtype is _F64 or v.dtype == _F64):
+            # a float64 array is what np.asarray(v, dtype=float) returns for it: v itself;
+            # a float stays a float (the run log stores both as float64)
+            if type(v) is float or (type(v) is ndarray and (v.dtype is _F64 or v.dtype == _F64)):
                 arr = v
             else:
                 try:
