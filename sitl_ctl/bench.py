@@ -226,13 +226,14 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
     estimator) -> Pipeline.tick (controller, output mode) -> pack the command. Default
     pipeline config (two-step, angles output, autopilot estimator)."""
     from sitl_ctl.link.connection import mavlink
-    from sitl_ctl.link.framing import FrameDecoder, StreamParser
+    from sitl_ctl.link.framing import FrameDecoder, FramePacker, StreamParser
     from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig
 
     periods = _period_frames((n + 60) / rate_hz, rate_hz)
     pipe = Pipeline(PipelineConfig(rate_hz=rate_hz))
     rx = StreamParser(FrameDecoder(mavlink))
     tx = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+    pack = FramePacker().pack  # as the link packs
     perf = time.perf_counter_ns
     samples = []
     parts: dict[str, list] = {"parse": [], "on_message": [], "tick": [], "encode": []}
@@ -250,7 +251,7 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
         res = pipe.tick(1_700_000_000.0 + t)
         d = perf()
         for m in res.messages:
-            m.pack(tx)
+            pack(m, tx)
         e = perf()
         if k >= 50:  # after the JIT warm-up
             samples.append(e - a)

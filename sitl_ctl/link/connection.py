@@ -54,7 +54,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
-from sitl_ctl.link.framing import FrameDecoder, StreamParser
+from sitl_ctl.link.framing import FrameDecoder, FramePacker, StreamParser
 from sitl_ctl.replay.tlog import TlogWriter
 
 os.environ["MAVLINK20"] = "1"  # before mavutil is imported anywhere: MAVLink 2 framing
@@ -733,6 +733,7 @@ class Link:
         self._t = transport
         self.mav = _Codec(None, srcSystem=int(source_system), srcComponent=int(source_component))
         self._decoder = FrameDecoder(mavlink)
+        self._pack = FramePacker().pack  # msg.pack(self.mav)'s bytes (a signed link: pymavlink's own)
         # source -> parser; all judge signatures with self.mav (its signing state)
         self._parsers: dict = {None: StreamParser(self._decoder, self.mav)}
         self._parsers[None].warm()  # the compiled scan loaded before the first message arrives
@@ -921,7 +922,7 @@ class Link:
         time so that replay reads back the exact time the tick computed with."""
         if self._closed:
             raise LinkError("send on a closed link")
-        buf = msg.pack(self.mav)
+        buf = self._pack(msg, self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self._t.write(buf, self._dest)
         self.stats.tx_messages += 1
@@ -936,7 +937,7 @@ class Link:
             return
         bufs = []
         for msg in msgs:
-            bufs.append(msg.pack(self.mav))
+            bufs.append(self._pack(msg, self.mav))
             self.mav.seq = (self.mav.seq + 1) % 256
         if isinstance(self._t, (_UdpIn, _UdpOut)):
             for b in bufs:  # one packet per datagram, as MAVLink peers expect

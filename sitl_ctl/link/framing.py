@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import operator
 
+import struct
+
 import numpy as np
 
 from sitl_ctl._jit import jit
@@ -44,7 +46,7 @@ except Exception:  # pragma: no cover - exercised only where fastcrc is missing
     _mcrf4xx = None
 
 __all__ = ["MAGIC_V1", "MAGIC_V2", "HEADER_V1", "HEADER_V2", "SIGNATURE_LEN", "IFLAG_SIGNED", "x25crc",
-           "default_dialect", "crc_extra_table", "k_crc", "k_frame", "FrameDecoder", "StreamParser"]
+           "default_dialect", "crc_extra_table", "k_crc", "k_frame", "FrameDecoder", "FramePacker", "StreamParser"]
 
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
@@ -262,6 +264,73 @@ class FrameDecoder:
         m._payload = mb[6:end - start - 2 - sig]  # sic: what pymavlink's decode stores
         m._crc = buf[end - sig - 2] | (buf[end - sig - 1] << 8)
         return m
+
+
+_HEADER_V2_PACK = struct.Struct("<BBBBBBBHB").pack
+
+
+class FramePacker:
+    """pymavlink message -> MAVLink 2 frame: the bytes ``msg.pack(mav)`` returns, and the
+    message's ``_header``, ``_payload``, ``_msgbuf`` and ``_crc`` set as it sets them
+    (fields in wire order, the payload's trailing zeros trimmed, CRC with the message's
+    CRC_EXTRA), in a few struct calls instead of pymavlink's per-message objects. A signed
+    link, a MAVLink 1 dialect or a message with text fields is left to ``msg.pack``."""
+
+    def __init__(self) -> None:
+        self._plans: dict[type, tuple | None] = {}
+
+    @staticmethod
+    def _plan(cls) -> tuple | None:
+        import sys
+
+        dialect = sys.modules.get(cls.__module__)
+        if (dialect is None or float(getattr(dialect, "WIRE_PROTOCOL_VERSION", "1.0")) != 2.0
+                or any(f.endswith("s") for f in _formats(cls.unpacker.format))):
+            return None
+        names, lengths = list(cls.ordered_fieldnames), list(cls.lengths)
+        arrays = [(n, L) for n, L in zip(names, lengths)]
+        flat = all(L == 1 for L in lengths)
+        get = operator.attrgetter(*names) if flat and len(names) > 1 else None
+        return cls.unpacker.pack, cls.crc_extra, get, arrays
+
+    def pack(self, msg, mav) -> bytes:
+        cls = type(msg)
+        plan = self._plans.get(cls, False)
+        if plan is False:
+            plan = self._plans[cls] = self._plan(cls)
+        if plan is None or mav.signing.sign_outgoing:
+            return msg.pack(mav)
+        pack, crc_extra, get, arrays = plan
+        if get is not None:
+            payload = pack(*get(msg))
+        else:
+            vals = []
+            for name, n in arrays:
+                v = getattr(msg, name)
+                if n == 1:
+                    vals.append(v)
+                else:
+                    vals.extend(v[:n])
+            payload = pack(*vals)
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zero bytes
+            plen -= 1
+        if plen != len(payload):
+            payload = payload[:plen]
+        h = msg._header
+        h.mlen, h.incompat_flags, h.compat_flags = plen, 0, 0
+        h.seq, h.srcSystem, h.srcComponent = mav.seq, mav.srcSystem, mav.srcComponent
+        mid = h.msgId
+        buf = bytearray(_HEADER_V2_PACK(MAGIC_V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                                        mid & 0xFFFF, mid >> 16))
+        buf += payload
+        crc = x25crc(bytes(buf[1:]) + bytes((crc_extra,)))
+        buf.append(crc & 0xFF)
+        buf.append(crc >> 8)
+        msg._payload = payload
+        msg._crc = crc
+        msg._msgbuf = buf
+        return bytes(buf)
 
 
 # ---------------------------------------------------------------------------------------

@@ -43,6 +43,7 @@ import click
 import numpy as np
 
 from sitl_ctl.control.registry import DEFAULT_CONTROLLER
+from sitl_ctl.link.framing import FramePacker
 from sitl_ctl.replay.accuracy import JUDGED_TYPES, AttitudeJudge
 from sitl_ctl.replay.tlog import TlogReader, TlogStats, TlogWriter, pymavlink_parse_rate
 from sitl_ctl.runtime.outputs import OutputMode
@@ -246,9 +247,9 @@ def consumed_types(dialect=None) -> set[str]:
 # ---------------------------------------------------------------------------------------
 
 
-def _payload(msg, mav) -> bytes:
+def _payload(msg, mav, _pack=FramePacker().pack) -> bytes:
     """The packed payload (what goes on the wire) of a message, without header and CRC."""
-    buf = msg.pack(mav)
+    buf = _pack(msg, mav)  # msg.pack(mav), as the link packs it
     hdr = 10 if buf[0] == 0xFD else 6
     return bytes(buf[hdr:-2])
 
