@@ -278,22 +278,28 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
 
 def bench_sim(seconds: float, continuous_seconds: float) -> dict[str, Any]:
     """``simulate`` (model helper) at 100 Hz control / 1 kHz physics, default controller;
-    continuous mode integrates at its default 2e-5 s, so it runs a shorter flight."""
+    continuous mode integrates at its default 2e-5 s, so it runs a shorter flight, and the
+    four-step law (the slowest there: its whole law at every stage) a fifth of that."""
+    from sitl_ctl.control.registry import DEFAULT_CONTROLLER
     from sitl_ctl.sim.closed_loop import SimConfig, simulate
 
     out: dict[str, Any] = {}
-    for mode in ("sampled", "continuous"):
-        def one(mode=mode) -> dict:
-            secs = seconds if mode == "sampled" else continuous_seconds
-            simulate(SimConfig(duration_s=0.05, control_hz=100.0, physics_hz=1000.0, mode=mode))  # JIT load
-            res = simulate(SimConfig(duration_s=secs, control_hz=100.0, physics_hz=1000.0, mode=mode))
+    default = DEFAULT_CONTROLLER.value
+    runs = (("sampled", default, seconds), ("continuous", default, continuous_seconds),
+            ("continuous_four_step", "four-step", continuous_seconds / 5.0))
+    for key, controller, secs in runs:
+        def one(mode=key.split("_")[0], controller=controller, secs=secs) -> dict:
+            cfg = dict(control_hz=100.0, physics_hz=1000.0, mode=mode, controller=controller)
+            simulate(SimConfig(duration_s=0.02, **cfg))  # JIT load
+            res = simulate(SimConfig(duration_s=secs, **cfg))
             sm = res.summary
             return {"controller": res.meta.get("controller"), "simulated_s": sm.get("simulated_s"),
                     "wall_s": sm.get("wall_s"), "realtime_factor": sm.get("realtime_factor"),
                     "loop_realtime_factor": sm.get("loop_realtime_factor"), "setup_s": sm.get("setup_s"),
+                    "wall_per_simulated_s": (sm["wall_s"] / sm["simulated_s"]) if sm.get("simulated_s") else None,
                     "diverged": sm.get("diverged")}
 
-        out[mode] = _guard(one)
+        out[key] = _guard(one)
     return out
 
 
@@ -529,6 +535,9 @@ def format_table(r: dict) -> str:
         else:
             row(f"simulator {mode}, 100 Hz / 1 kHz", f"{_fmt(v.get('realtime_factor'))} × real time",
                 "sim" if mode == "sampled" else None)
+    v = s.get("continuous_four_step", {}) if not na(s) else s
+    if v and not na(v):
+        row("  continuous, four-step: wall per simulated second", f"{_fmt(v.get('wall_per_simulated_s'))} s")
     rp = r.get("replay", {})
     if na(rp):
         row("replay", "—", "replay_rt", "  " + na(rp))
