@@ -535,10 +535,20 @@ class Session:
         cal = rc_channel(params, ch, COPTER_DEAD_ZONE_US["throttle"])  # ArduPilot's defaults where unread
         thr_dz = params.get("THR_DZ")  # read in preflight; ArduCopter's default 100
         band = af.throttle_hold_band_us(cal["MIN"], cal["MAX"], 100.0 if thr_dz is None else thr_dz)
+        timeout = self.opts.engage_timeout_s
         self._notice(f"takeoff: holding in GUIDED; centre the throttle (RC{ch} {band[0]:.0f}..{band[1]:.0f} us) "
-                  f"to go on {then}")
+                     f"to go on {then} (giving up after {timeout:g} s)")
+        t0 = time.monotonic()
         try:
-            ok, pwm = await af.wait_throttle_centred(self.link, band, self.opts.engage_timeout_s, ch, ended)
+            while True:  # in pieces of notice_every_s, saying what the stick reads between them
+                left = timeout - (time.monotonic() - t0)
+                ok, pwm = await af.wait_throttle_centred(self.link, band, max(0.0, min(self.opts.notice_every_s, left)),
+                                                         ch, ended)
+                if ok or ended() or time.monotonic() - t0 >= timeout:
+                    break
+                self._notice(f"  still waiting for the throttle: RC{ch} = "
+                             f"{'no RC_CHANNELS yet' if pwm is None else f'{pwm} us'}, "
+                             f"{time.monotonic() - t0:.0f} of {timeout:g} s")
         except af.TakeoffError as exc:
             raise PreflightError(str(exc)) from None
         if not ok:
