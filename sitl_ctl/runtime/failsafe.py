@@ -117,6 +117,43 @@ class Failsafes:
         return None
 
 
+@dataclass(frozen=True)
+class RestLimits:
+    """``motors`` engages only on a vehicle near rest (``not_at_rest``).
+
+    The two-step law's inertia estimate (4.119) grows as I^_i' = -w_ei u_i / lambda_i with
+    u_i ~ -(k_ui + 1/2) w_ei, i.e. by ~(k_ui + 1/2) w_ei^2 / lambda_i >= 0: an engage in
+    motion (the reference is anchored at rest where the vehicle is, so e2 = -V and Q_d differs
+    from Q) starts with a large omega_e and raises I^, which is the rate loop's gain, in the
+    first tenths of a second. On ArduPilot's SITL, whose passthrough adds tens of ms of delay
+    to the rate loop, a gain of ~2x nominal is already an oscillation that (4.119) feeds on up
+    to the top of its band, and the saturated mixer then climbs (docs/motors-engage.md).
+    """
+
+    speed_m_s: float = 0.2  # |V| of the estimate
+    rate_rad_s: float = 0.2  # |omega|
+    tilt_deg: float = 10.0
+    hold_s: float = 1.0  # all three inside their limits this long, without a break
+    timeout_s: float = 30.0  # not at rest by then: the session is not engaged
+
+
+def not_at_rest(v_ned_m_s, omega_rad_s, q, limits: RestLimits) -> str | None:
+    """None when the vehicle is inside every limit of ``limits``; else what is not, in words
+    (tilt from q = (w, x, y, z): cos tilt = 1 - 2 (x^2 + y^2)). Non-finite values are not rest."""
+    speed = math.sqrt(sum(float(x) ** 2 for x in v_ned_m_s))
+    rate = math.sqrt(sum(float(x) ** 2 for x in omega_rad_s))
+    cos_tilt = 1.0 - 2.0 * (float(q[1]) ** 2 + float(q[2]) ** 2)
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt)))) if math.isfinite(cos_tilt) else math.nan
+    why = []
+    if not speed <= limits.speed_m_s:
+        why.append(f"speed {speed:.2f} m/s > {limits.speed_m_s:g}")
+    if not rate <= limits.rate_rad_s:
+        why.append(f"body rate {rate:.2f} rad/s > {limits.rate_rad_s:g}")
+    if not tilt <= limits.tilt_deg:
+        why.append(f"tilt {tilt:.1f} deg > {limits.tilt_deg:g}")
+    return ", ".join(why) or None
+
+
 # ---------------------------------------------------------------------------------------
 # The watchdog outside the event loop
 # ---------------------------------------------------------------------------------------

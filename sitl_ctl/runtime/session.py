@@ -163,6 +163,8 @@ class SessionOptions:
     land: bool = False  # at the end, after the release: LAND, and wait for the disarm
     land_timeout_s: float = 120.0
     signing: Any = None  # link.signing.Signing: our frames signed, only the vehicle's signed ones believed
+    # motors: engage only once the vehicle is near rest (failsafe.RestLimits says why)
+    rest: fs.RestLimits = field(default_factory=fs.RestLimits)
 
 
 @dataclass
@@ -623,6 +625,11 @@ class Session:
                     if not ok:
                         self.stop(EndReason.NOT_ENGAGED, f"engage switch (channel {self.opts.engage_channel}) "
                                                          f"not high within {self.opts.engage_timeout_s:g} s")
+            if self.end_reason is None and self.pipeline.mode is OutputMode.MOTORS:
+                why = await self._wait_at_rest()
+                if why is not None:
+                    self.stop(EndReason.NOT_ENGAGED, f"motors: the vehicle did not come to rest within "
+                                                     f"{self.opts.rest.timeout_s:g} s ({why}): not engaged")
             if self.end_reason is None:
                 self.phase = Phase.CONTROL
                 with _speak_if_slow(self._notice, "compiling the controller and estimator kernels (first run "
@@ -682,6 +689,37 @@ class Session:
                 self._notice(f"  still waiting for RC{ch} high: RC{ch} = {'no RC_CHANNELS yet' if val is None else f'{val} us'}, "
                              f"{opts.engage_timeout_s - left:.0f} of {opts.engage_timeout_s:g} s")
         return False
+
+    async def _wait_at_rest(self) -> str | None:
+        """WAIT (motors): until the estimate has been inside ``opts.rest`` for its hold time
+        (vehicle time), the autopilot still flying its own motors; None then, else what was
+        last not at rest after the timeout. Says so when it has to wait."""
+        lim = self.opts.rest
+        pipe = self.pipeline
+        state = {"why": "no attitude or position yet", "since": None}
+
+        def held() -> bool:
+            if not pipe.ready:
+                return False
+            st = pipe.estimator.state(pipe.t_vehicle_s)
+            why = fs.not_at_rest(st.v_ned_m_s, st.omega_rad_s, st.q, lim)
+            state["why"] = why
+            if why is not None:
+                state["since"] = None
+                return False
+            if state["since"] is None:
+                state["since"] = pipe.t_vehicle_s
+            return pipe.t_vehicle_s - state["since"] >= lim.hold_s
+
+        self._ingest()
+        held()
+        if state["why"] is not None:
+            self._notice(f"motors: waiting for the vehicle to come to rest before engaging ({state['why']}); "
+                         f"an engage in motion winds up the adaptive gains (giving up after {lim.timeout_s:g} s)")
+        if await self._pace(lim.timeout_s, held):
+            self._notice("motors: the vehicle is at rest: engaging")
+            return None
+        return state["why"] or f"not at rest for {lim.hold_s:g} s without a break"
 
     def _warm_up(self) -> None:
         """One throwaway tick on a copy of the pipeline, so that the first real tick does not
