@@ -62,7 +62,7 @@ def test_motors_waits_for_rest_then_engages(tmp_path):
     res, notices, servo, _ = _fly(tmp_path, {"pilot_sticks": FORWARD, "drag_n_s_m": 1.0}, rest)
     assert res.end_reason == "duration", res.detail
     assert any(n.startswith("motors: waiting for the vehicle to come to rest") for n in notices), notices
-    assert "motors: the vehicle is at rest: engaging" in notices
+    assert any(n.startswith("motors: the vehicle is at rest: engaging (after ") for n in notices), notices
     a, _ = runlog.load(res.controller_log)
     v0 = float(np.linalg.norm(a["v_ned_m_s"][0]))
     w0 = float(np.linalg.norm(a["omega_rad_s"][0]))

@@ -378,8 +378,9 @@ def test_motors_by_servo_passthrough_hover_and_hand_back(arducopter_hover, altit
     assert all(1450 <= p <= 1750 for p in s["servo"]), s["servo"]  # ArduCopter's hover, ~1590 us
 
 
-# Last: after this flight the motors tests above, on the same SITL instance, lost their pitch
-# loop (bang-bang PWM, ended by the tilt failsafe); the cause is not found yet.
+# Last: the motors tests above, engaged right after a circle with the vehicle still moving,
+# lost their pitch or roll loop (bang-bang PWM, ended by the tilt failsafe); motors now waits
+# for the vehicle to be at rest (docs/motors-engage.md).
 def test_four_step_in_rates_keeps_its_heading_and_tracks_a_circle(arducopter_hover):
     """Four-step in ``rates`` with fly's default preset for it (4step-rates): a hover, then
     the 5 m circle at 2 m/s. With 4step-sampled's yaw gain (K3 yaw 20) the heading

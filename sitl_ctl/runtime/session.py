@@ -713,11 +713,13 @@ class Session:
 
         self._ingest()
         held()
+        t0 = pipe.t_vehicle_s
         if state["why"] is not None:
             self._notice(f"motors: waiting for the vehicle to come to rest before engaging ({state['why']}); "
                          f"an engage in motion winds up the adaptive gains (giving up after {lim.timeout_s:g} s)")
         if await self._pace(lim.timeout_s, held):
-            self._notice("motors: the vehicle is at rest: engaging")
+            waited = pipe.t_vehicle_s - t0 if math.isfinite(t0) else math.nan
+            self._notice(f"motors: the vehicle is at rest: engaging (after {waited:.1f} s of vehicle time)")
             return None
         return state["why"] or f"not at rest for {lim.hold_s:g} s without a break"
 
