@@ -21,7 +21,7 @@ from sitl_ctl.runtime.session import Session, SessionOptions
 
 pytestmark = pytest.mark.integration
 
-FORWARD = "0-1.0:pitch=-300"  # stick forward for the first second of sim time
+FORWARD = "0-0.5:pitch=-300"  # stick forward for the first half second of sim time
 
 
 def _fly(tmp_path, vehicle_kw, rest, duration_s=0.5):
@@ -56,12 +56,13 @@ def test_not_at_rest_words():
 
 
 def test_motors_waits_for_rest_then_engages(tmp_path):
-    """Flown forward for 1 s, then the stick centred: drag slows it; the first tick of
+    """Flown forward for 0.5 s, then the stick centred: drag slows it; the first tick of
     ours is at rest (before this rule it engaged at once, with the vehicle moving)."""
     rest = fs.RestLimits(timeout_s=10.0)
-    res, notices, servo, _ = _fly(tmp_path, {"pilot_sticks": FORWARD, "drag_n_s_m": 1.0}, rest)
+    res, notices, servo, _ = _fly(tmp_path, {"pilot_sticks": FORWARD, "drag_n_s_m": 2.0}, rest)
     assert res.end_reason == "duration", res.detail
-    assert any(n.startswith("motors: waiting for the vehicle to come to rest") for n in notices), notices
+    waiting = [n for n in notices if n.startswith("motors: waiting for the vehicle to come to rest before engaging (speed ")]
+    assert waiting, notices  # it was moving when the session was ready to engage
     assert any(n.startswith("motors: the vehicle is at rest: engaging (after ") for n in notices), notices
     a, _ = runlog.load(res.controller_log)
     v0 = float(np.linalg.norm(a["v_ned_m_s"][0]))
