@@ -7,6 +7,9 @@ lost for ``heartbeat_timeout_s`` past its next 1 Hz beat, a needed stream older 
 stale limit, our own loop stalled longer than ``stale_s``, the estimate's GPS fix too old,
 the horizontal tracking error above ``max_error_m``.
 
+``RestLimits`` / ``not_at_rest``: before ``motors`` engages, the vehicle must be near rest
+(speed, body rate, tilt); the session waits for it, or does not engage.
+
 ``LoopWatchdog``: a daemon thread outside the event loop. The loop pets it from a timer
 callback; if the loop itself stops running (a callback that blocks, a hung system call)
 for longer than the limit, the thread sends the release on its own (``release_messages``)
