@@ -33,6 +33,7 @@ raises on anything the wire can carry.
 from __future__ import annotations
 
 import math
+import operator
 from collections import Counter
 
 import numpy as np
@@ -68,6 +69,9 @@ ARDUPILOT_TIMING = {"gps_delay_s": 0.08, "mag_delay_s": 0.05}
 _EPOCH_USEC_THRESHOLD = 1.0e15  # ~31 years of uptime
 # A time_usec of 0 once the vehicle has been up this long is no stamp, not the boot instant.
 _NO_STAMP_AFTER_S = 1.0
+
+
+_RC_RAW = operator.attrgetter(*(f"chan{i}_raw" for i in range(1, 19)))  # RC_CHANNELS' 18 fields
 
 
 def _finite(*vals) -> bool:
@@ -159,14 +163,14 @@ class Decoder:
 
     # -- attitude --------------------------------------------------------------------
     def _attitude_quaternion(self, m, _t):
-        q = (float(m.q1), float(m.q2), float(m.q3), float(m.q4))
-        w = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
+        q0, q1, q2, q3 = q = (float(m.q1), float(m.q2), float(m.q3), float(m.q4))
+        w0, w1, w2 = w = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
         if not _finite(*q, *w):
             return None
-        n = math.sqrt(sum(c * c for c in q))
+        n = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         if abs(n - 1.0) > 0.1:
             return None
-        if max(abs(c) for c in w) > _MAX_GYRO_RAD_S:
+        if max(abs(w0), abs(w1), abs(w2)) > _MAX_GYRO_RAD_S:
             return None
         return AttitudeSample(self._t_ms(m), np.array(q) / n, np.array(w))
 
@@ -201,12 +205,13 @@ class Decoder:
         fields_updated); None: judged by ``_mag_reading``."""
         if t is None or not _finite(*acc, *gyro, *mag):
             return None
-        if max(abs(c) for c in acc) > _MAX_ACCEL_M_S2 or max(abs(c) for c in gyro) > _MAX_GYRO_RAD_S:
+        if (max(abs(acc[0]), abs(acc[1]), abs(acc[2])) > _MAX_ACCEL_M_S2
+                or max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > _MAX_GYRO_RAD_S):
             return None
         out = [ImuSample(t, np.array(gyro), np.array(acc))]
         if mag_new is False:
             return out
-        if any(c != 0.0 for c in mag):  # all-zero field = no compass
+        if mag[0] != 0.0 or mag[1] != 0.0 or mag[2] != 0.0:  # all-zero field = no compass
             t_mag = t - self.mag_delay_s if mag_new else self._mag_reading(key, t, mag)
             if t_mag is not None:
                 out.append(MagSample(t_mag, np.array(mag)))
@@ -284,7 +289,8 @@ class Decoder:
     def _local_position_ned(self, m, _t):
         p = (float(m.x), float(m.y), float(m.z))
         v = (float(m.vx), float(m.vy), float(m.vz))
-        if not _finite(*p, *v) or max(abs(c) for c in p) > 1.0e6 or max(abs(c) for c in v) > _MAX_SPEED_M_S:
+        if (not _finite(*p, *v) or max(abs(p[0]), abs(p[1]), abs(p[2])) > 1.0e6
+                or max(abs(v[0]), abs(v[1]), abs(v[2])) > _MAX_SPEED_M_S):
             return None
         return LocalPositionSample(self._t_ms(m), np.array(p), np.array(v))
 
@@ -293,7 +299,7 @@ class Decoder:
         n = int(m.chancount)
         if not 0 < n <= 18:
             n = 18
-        raw = [getattr(m, f"chan{i}_raw") for i in range(1, n + 1)]
+        raw = _RC_RAW(m)[:n]
         chans = tuple(0 if v == _UINT16_MAX else int(v) for v in raw)
         return RcSample(self._t_ms(m), chans)
 
