@@ -134,7 +134,31 @@ def test_se3_desired_rates_are_the_derivative_of_R_d_along_the_model():
 
         qdot = (qd_at(h) - qd_at(-h)) / (2 * h)
         w_fd = 2.0 * qmul(qinv(co.q_d), qdot)[1:]
-        np.testing.assert_allclose(co.omega_cmd_rad_s, w_fd, atol=1e-5)
+        np.testing.assert_allclose(co.internals["omega_d"], w_fd, atol=1e-5)
+
+
+def test_se3_rate_command_alone_brings_the_attitude_to_R_d():
+    """The rates output: a vehicle whose body rates follow omega_cmd exactly (Q' = 1/2 Q ⊗ W,
+    position and velocity held at the reference's) turns from a 40 deg error to R_d, with
+    |e_R| decaying at about k_R / k_W; the feed-forward W_d alone (zero in a hover) would
+    leave the error where it is."""
+    from sitl_ctl.frames import qnormalize
+
+    ctl = build_controller("se3", VEH, options=ControllerOptions(yaw_mode="setpoint"))
+    ref = make_reference("hover", p_ned_m=(0.0, 0.0, -1.0), yaw_rad=0.3).sample(0.0)
+    q = euler_to_q(0.5, -0.4, 1.2)
+    dt, errs = 1e-3, []
+    for k in range(3000):
+        s = VehicleState(k * dt, ref.p.copy(), np.zeros(3), q, np.zeros(3))
+        co = ctl.step(k * dt, s, ref, dt)
+        errs.append(float(np.linalg.norm(co.internals["e_R"])))
+        w = co.omega_cmd_rad_s
+        q = qnormalize(q + 0.5 * dt * qmul(q, np.array([0.0, *w])))
+    rate = min(ctl.gains.k_R[i] / ctl.gains.k_W[i] for i in range(3))
+    assert errs[0] > 0.3
+    assert errs[-1] < 1e-3 * errs[0]
+    assert errs[1000] < errs[0] * math.exp(-0.8 * rate * 1.0)  # at least 80 % of the rate after 1 s
+    assert all(b <= a + 1e-12 for a, b in zip(errs, errs[1:]))  # never grows
 
 
 @pytest.mark.parametrize("kind", KINDS)

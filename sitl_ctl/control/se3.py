@@ -26,6 +26,15 @@ limit is active the horizontal part of A is scaled and taken as locally constant
 and f' = 0.
 
 k_x, k_v (N/m, N s/m) and k_R, k_W (N m, N m s, per axis) are gains; ``theta`` is empty.
+
+The body-rate command (``rates`` output: the autopilot's rate loop takes the place of M) is
+the rate at which M's PD term -k_R e_R - k_W e_W vanishes,
+
+    W_t = R_L^T R_d W_d - (k_R / k_W) e_R,
+
+so that an attitude error decays at k_R / k_W per axis under a rate loop that follows W_t
+(kinematically, e_R' ~ -(k_R / k_W) e_R near R_d). Lee et al. give only M; the feed-forward
+W_d alone would leave the attitude error uncorrected.
 """
 from __future__ import annotations
 
@@ -114,7 +123,9 @@ SE3Params = record_dtype([
     ("mass", "f8"), ("g", "f8"), ("tan_max", "f8"), ("use_yaw", "?"),
 ])
 SE3Output = record_dtype([
-    ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4), ("omega_cmd", "f8", 3),  # f, M, R_d, W_d
+    ("thrust_n", "f8"), ("torque_nm", "f8", 3), ("q_d", "f8", 4),  # f, M, R_d
+    ("omega_cmd", "f8", 3),  # the body-rate command W_t (module docstring)
+    ("omega_d", "f8", 3), ("e_R", "f8", 3),  # W_d (R_d's frame), e_R
     ("mu_d", "f8", 3),  # what A asks for, (A + m g e3)/m
     ("tilt_limited", "f8"), ("invalid_input", "f8"), ("reason", "i8"),  # domain.REASONS[reason]
 ])
@@ -212,8 +223,10 @@ def _se3(r, x, P):
     qd = rotation_to_q(Rd)
     for i in range(4):
         r.q_d[i] = qd[i]
-    for i in range(3):
-        r.omega_cmd[i] = Wd[i]
+    for i in range(3):  # W_t = R_L^T R_d W_d - (k_R / k_W) e_R: where the PD term of M vanishes
+        r.omega_cmd[i] = Wd_b[i] - (kR[i] / kW[i]) * eR[i]
+        r.omega_d[i] = Wd[i]
+        r.e_R[i] = eR[i]
     # virtual acceleration: what A asks for, (A + m g e3)/m
     r.mu_d[0] = A[0] / mass
     r.mu_d[1] = A[1] / mass
@@ -226,6 +239,7 @@ def _finite_record(r):
     ok = math.isfinite(r.thrust_n)
     for i in range(3):
         ok = ok and math.isfinite(r.torque_nm[i]) and math.isfinite(r.omega_cmd[i]) and math.isfinite(r.mu_d[i])
+        ok = ok and math.isfinite(r.omega_d[i]) and math.isfinite(r.e_R[i])
     for i in range(4):
         ok = ok and math.isfinite(r.q_d[i])
     return ok
@@ -290,7 +304,8 @@ class SE3Controller:
                        ref.j, ref.s, ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acc_rad_s2, thrust_arg(thrust_n),
                        self.theta, self._P, self._M, 0.0)
         r = o.reshape(())  # 0-d: r[name] is the field itself
-        return baseline_output(self, t_s, r, {"tilt_limited": float(r["tilt_limited"])})
+        return baseline_output(self, t_s, r, {"tilt_limited": float(r["tilt_limited"]), "omega_d": r["omega_d"],
+                                              "e_R": r["e_R"]})
 
 
 def build(vehicle: VehicleParams, gains: Mapping, options: ControllerOptions = ControllerOptions()) -> SE3Controller:
