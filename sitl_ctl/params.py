@@ -11,7 +11,6 @@ import dataclasses
 import tomllib
 import types
 import typing
-from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
@@ -93,9 +92,21 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ParamError(f"{p}: not valid TOML: {exc}") from None
 
 
+def packaged_data():
+    """``sitl_ctl/data`` (vehicle files, gain presets): the folder beside this module when the
+    package is on disk, else importlib.resources' view of it (a zipped install). The folder
+    is tried first because importing importlib.resources costs a command ~15 ms."""
+    folder = Path(__file__).resolve().parent / "data"
+    if folder.is_dir():
+        return folder
+    from importlib import resources
+
+    return resources.files("sitl_ctl") / "data"
+
+
 def read_packaged_toml(relpath: str) -> dict[str, Any]:
     """A TOML file shipped in ``sitl_ctl/data`` (vehicle files, gain presets)."""
-    ref = resources.files("sitl_ctl") / "data" / relpath
+    ref = packaged_data() / relpath
     try:
         return tomllib.loads(ref.read_text(encoding="utf-8"))
     except FileNotFoundError:

@@ -302,11 +302,12 @@ def _norm2_jet(x, y, xd, yd, xdd, ydd):
 
 
 @jit
-def _qmul_into(p, q, out, o):
-    out[o + 0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
-    out[o + 1] = q[0] * p[1] + p[0] * q[1] + (p[2] * q[3] - p[3] * q[2])
-    out[o + 2] = q[0] * p[2] + p[0] * q[2] + (p[3] * q[1] - p[1] * q[3])
-    out[o + 3] = q[0] * p[3] + p[0] * q[3] + (p[1] * q[2] - p[2] * q[1])
+def _qmul(p0, p1, p2, p3, q0, q1, q2, q3):
+    """P ⊙ Q (2.20) on scalars (no array: the interpreted kernel pays for every element access)."""
+    return (p0 * q0 - p1 * q1 - p2 * q2 - p3 * q3,
+            q0 * p1 + p0 * q1 + (p2 * q3 - p3 * q2),
+            q0 * p2 + p0 * q2 + (p3 * q1 - p1 * q3),
+            q0 * p3 + p0 * q3 + (p1 * q2 - p2 * q1))
 
 
 @jit
@@ -425,54 +426,38 @@ def desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate
     kkdd = -4.0 * kk * kkd * q0d - 2.0 * kk * kk * q0dd
     q1, q1d, q1dd = _scale_jet(-by, -byd, -bydd, kk, kkd, kkdd)
     q2, q2d, q2dd = _scale_jet(bx, bxd, bxdd, kk, kkd, kkdd)
-    qt = np.array([q0, q1, q2, 0.0])
-    qtd = np.array([q0d, q1d, q2d, 0.0])
-    qtdd = np.array([q0dd, q1dd, q2dd, 0.0])
-
-    q_d = np.empty(4)
-    q_d_dot = np.empty(4)
-    q_d_ddot = np.empty(4)
+    # Q_tilt = (q0, q1, q2, 0) and its derivatives; with yaw Q_d = Q_z ⊙ Q_tilt and the
+    # product rule: Q_d' = Q_z' ⊙ Q_t + Q_z ⊙ Q_t', Q_d'' = Q_z'' ⊙ Q_t + 2 Q_z' ⊙ Q_t' + Q_z ⊙ Q_t''
     if use_yaw:
-        ch, sh = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-        qz = np.array([ch, 0.0, 0.0, sh])
-        qzd = np.array([-0.5 * yaw_rate * sh, 0.0, 0.0, 0.5 * yaw_rate * ch])
-        qzdd = np.array([-0.5 * yaw_acc * sh - 0.25 * yaw_rate * yaw_rate * ch, 0.0, 0.0,
-                         0.5 * yaw_acc * ch - 0.25 * yaw_rate * yaw_rate * sh])
-        tmp = np.empty(12)
-        _qmul_into(qz, qt, q_d, 0)  # Q_d = Q_z ⊙ Q_tilt
-        _qmul_into(qzd, qt, tmp, 0)
-        _qmul_into(qz, qtd, tmp, 4)
-        for i in range(4):
-            q_d_dot[i] = tmp[i] + tmp[4 + i]
-        _qmul_into(qzdd, qt, tmp, 0)
-        _qmul_into(qzd, qtd, tmp, 4)
-        _qmul_into(qz, qtdd, tmp, 8)
-        for i in range(4):
-            q_d_ddot[i] = tmp[i] + 2.0 * tmp[4 + i] + tmp[8 + i]
+        ch, sh = math.cos(0.5 * yaw), math.sin(0.5 * yaw)  # Q_z = (ch, 0, 0, sh)
+        zd0, zd3 = -0.5 * yaw_rate * sh, 0.5 * yaw_rate * ch
+        zdd0 = -0.5 * yaw_acc * sh - 0.25 * yaw_rate * yaw_rate * ch
+        zdd3 = 0.5 * yaw_acc * ch - 0.25 * yaw_rate * yaw_rate * sh
+        d0, d1, d2, d3 = _qmul(ch, 0.0, 0.0, sh, q0, q1, q2, 0.0)
+        a0, a1_, a2_, a3_ = _qmul(zd0, 0.0, 0.0, zd3, q0, q1, q2, 0.0)
+        b0, b1_, b2_, b3_ = _qmul(ch, 0.0, 0.0, sh, q0d, q1d, q2d, 0.0)
+        e0, e1, e2, e3 = a0 + b0, a1_ + b1_, a2_ + b2_, a3_ + b3_
+        a0, a1_, a2_, a3_ = _qmul(zdd0, 0.0, 0.0, zdd3, q0, q1, q2, 0.0)
+        b0, b1_, b2_, b3_ = _qmul(zd0, 0.0, 0.0, zd3, q0d, q1d, q2d, 0.0)
+        c0, c1_, c2_, c3_ = _qmul(ch, 0.0, 0.0, sh, q0dd, q1dd, q2dd, 0.0)
+        f0, f1, f2, f3 = a0 + 2.0 * b0 + c0, a1_ + 2.0 * b1_ + c1_, a2_ + 2.0 * b2_ + c2_, a3_ + 2.0 * b3_ + c3_
     else:
-        for i in range(4):
-            q_d[i] = qt[i]
-            q_d_dot[i] = qtd[i]
-            q_d_ddot[i] = qtdd[i]
+        d0, d1, d2, d3 = q0, q1, q2, 0.0
+        e0, e1, e2, e3 = q0d, q1d, q2d, 0.0
+        f0, f1, f2, f3 = q0dd, q1dd, q2dd, 0.0
+    q_d = np.array([d0, d1, d2, d3])
+    q_d_dot = np.array([e0, e1, e2, e3])
+    q_d_ddot = np.array([f0, f1, f2, f3])
 
-    a0, a1_, a2_, a3_ = q_d[0], q_d[1], q_d[2], q_d[3]
     # omega_d = vec(2 Q_d^-1 ⊙ Q_d') (D.1); omega_d' = vec(2 Q_d^-1 ⊙ Q_d'') (module docstring)
-    omega_d = np.empty(3)
-    omega_d_dot = np.empty(3)
-    omega_d[0], omega_d[1], omega_d[2] = _vec_of_2conj_mul(a0, a1_, a2_, a3_, q_d_dot[0], q_d_dot[1],
-                                                           q_d_dot[2], q_d_dot[3])
-    omega_d_dot[0], omega_d_dot[1], omega_d_dot[2] = _vec_of_2conj_mul(a0, a1_, a2_, a3_, q_d_ddot[0],
-                                                                       q_d_ddot[1], q_d_ddot[2], q_d_ddot[3])
+    w0, w1, w2 = _vec_of_2conj_mul(d0, d1, d2, d3, e0, e1, e2, e3)
+    omega_d = np.array([w0, w1, w2])
+    w0, w1, w2 = _vec_of_2conj_mul(d0, d1, d2, d3, f0, f1, f2, f3)
+    omega_d_dot = np.array([w0, w1, w2])
 
     # mu_d_eff = g e3 - f, back in NED: f_ned = R_z(psi) f_r (x = c xr - s yr, y = s xr + c yr)
-    mu_eff = np.empty(3)
-    mu_eff_dot = np.empty(3)
-    mu_eff[0] = -(c * hx - s * hy)
-    mu_eff[1] = -(s * hx + c * hy)
-    mu_eff[2] = g - fz
-    mu_eff_dot[0] = -(cd * hx + c * hxd - sd * hy - s * hyd)
-    mu_eff_dot[1] = -(sd * hx + s * hxd + cd * hy + c * hyd)
-    mu_eff_dot[2] = -fzd
+    mu_eff = np.array([-(c * hx - s * hy), -(s * hx + c * hy), g - fz])
+    mu_eff_dot = np.array([-(cd * hx + c * hxd - sd * hy - s * hyd), -(sd * hx + s * hxd + cd * hy + c * hyd), -fzd])
     return DesiredAttitude(q_d, q_d_dot, q_d_ddot, omega_d, omega_d_dot, u, ud, udd, mu_eff, mu_eff_dot,
                            tilt_limited, fz_guard, thrust_floor, False)
 

@@ -31,12 +31,13 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from sitl_ctl import _jit
 from sitl_ctl._jit import JIT_ENABLED, jit
 from sitl_ctl.control.registry import Derivatives, YawMode
 from sitl_ctl.params import ParamError
 
 __all__ = ["LazyInternals", "YawMode", "Derivatives", "yaw_mode_of", "derivatives_of", "Inputs", "thrust_arg", "LEVEL_Q",
-           "record_dtype"]
+           "record_dtype", "record_of"]
 
 LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
 
@@ -144,6 +145,60 @@ class FieldRecord(np.record):
         if attr in _vga(self, "dtype").fields:
             return _item(self, attr)  # the field: a scalar, or a view of a sub-array
         return _vga(self, attr)
+
+
+def _first_record(a):
+    """``a[0]``: the record a kernel reads and writes by field name."""
+    return a[0]
+
+
+class _RecordView:
+    """``a[0]`` for the interpreted kernels: attribute access to the fields of a one-element
+    record array, at the cost of a Python attribute instead of an np.void lookup (which
+    takes microseconds, and a kernel makes a hundred of them a call). A sub-array field is
+    a view of the array's storage, taken at its first read and kept; a scalar field is a
+    property that reads (a numpy scalar, as np.record gives) and writes the storage. So the
+    view is never stale, and the kernels see the values np.record would give them. As
+    numba requires, a kernel writes a sub-array field element by element (``r.q_d[i] = x``),
+    never by assigning the field."""
+
+    def __init__(self, a: np.ndarray) -> None:
+        self._a = a
+
+    def __getattr__(self, name):  # the first read of a sub-array field
+        try:
+            view = self._a[name][0]
+        except (ValueError, KeyError, IndexError):
+            raise AttributeError(f"kernel record has no field {name!r}") from None
+        self.__dict__[name] = view
+        return view
+
+
+def _scalar_field(name: str) -> property:
+    def get(self):
+        return self._a[name][0]
+
+    def set(self, value) -> None:
+        self._a[name][0] = value
+
+    return property(get, set, doc=f"the record's scalar field {name!r}")
+
+
+_VIEW_CLASSES: dict[np.dtype, type] = {}
+
+
+def _record_view(a: np.ndarray) -> _RecordView:
+    cls = _VIEW_CLASSES.get(a.dtype)
+    if cls is None:
+        dt = a.dtype
+        scalars = {n: _scalar_field(n) for n in dt.names if not dt.fields[n][0].shape}
+        cls = _VIEW_CLASSES[dt] = type("RecordView", (_RecordView,), scalars)
+    return cls(a)
+
+
+# The record of a one-element kernel record array, by field name: compiled, numba's own
+# record (a reference into the array); interpreted, a _RecordView.
+record_of = jit(_first_record) if _jit.JIT_ENABLED else _record_view
 
 
 def record_dtype(fields) -> np.dtype:

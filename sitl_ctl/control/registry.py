@@ -17,13 +17,12 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from enum import Enum
-from importlib import resources
 from pathlib import Path
 from typing import Mapping
 
 from sitl_ctl.contracts import Controller
 from sitl_ctl.model.params import VehicleParams
-from sitl_ctl.params import ParamError, read_packaged_toml, read_toml
+from sitl_ctl.params import ParamError, packaged_data, read_packaged_toml, read_toml
 
 
 class ControllerKind(str, Enum):
@@ -159,7 +158,7 @@ def output_preset(kind: ControllerKind | str, output: str) -> str | None:
 
 
 def packaged_presets() -> list[str]:
-    folder = resources.files("sitl_ctl") / "data" / "gains"
+    folder = packaged_data() / "gains"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 

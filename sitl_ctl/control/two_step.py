@@ -74,7 +74,7 @@ from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as _att
 from sitl_ctl.control.attitude import desired_attitude_kernel, h_jet, kbar, kbar_dot
 from sitl_ctl.control.common import (Derivatives, Inputs, LazyInternals, ThetaInMemory, YawMode, derivatives_of,
-                                     record_dtype, thrust_arg, unit_q, yaw_mode_of)
+                                     record_dtype, record_of, thrust_arg, unit_q, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr
@@ -447,8 +447,8 @@ def two_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_a
     """Check, evaluate (4.83)-(4.122), and with dt > 0 advance M: theta by Euler (ZOH) and
     projection, the "filtered" derivative's state. Returns a TwoStepOutput record (1,)."""
     o = np.zeros(1, dtype=TwoStepOutput)
-    r = o[0]
-    P0, M0 = P[0], M[0]
+    r = record_of(o)
+    P0, M0 = record_of(P), record_of(M)
     code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P0.n_theta)
     if code == VALID:
         Q = unit_q(q)
@@ -458,7 +458,7 @@ def two_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_a
             code = BAD_RESULT
     if code != VALID:
         o = np.zeros(1, dtype=TwoStepOutput)  # nothing of a failed evaluation leaks out
-        r = o[0]
+        r = record_of(o)
         _safe_output(r, P0.mass, P0.g, thrust_n, theta, code)
         return o
     if dt > 0.0 and math.isfinite(dt):

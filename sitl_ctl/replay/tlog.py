@@ -328,11 +328,12 @@ class TlogReader:
             if mid < len(want):
                 want[mid] = 1
         extra_tab = [-1] * (1 << 16)
+        extra_bytes = [b""] * (1 << 16)
         for mid, e in self._dec.crc_extra.items():
-            if mid < len(extra_tab):
+            if mid < len(extra_tab) and e >= 0:
                 extra_tab[mid] = e
-        extra_bytes = [bytes((e,)) if e >= 0 else b"" for e in extra_tab]
-        counts = [0] * (1 << 16)
+                extra_bytes[mid] = bytes((e,))
+        counts: dict[int, int] = {}  # msgid -> frames (a dict: a short log holds a few dozen ids)
         dec = self._dec.decode
         frame_at = self._frame_at
         crcf = x25crc
@@ -443,7 +444,7 @@ class TlogReader:
                 frames += 1
                 self.position = end
                 if msgid < 65536:
-                    counts[msgid] += 1
+                    counts[msgid] = counts.get(msgid, 0) + 1
                     wanted = want[msgid]
                 else:
                     st.by_type[self._names[msgid]] = st.by_type.get(self._names[msgid], 0) + 1
@@ -464,9 +465,8 @@ class TlogReader:
                     st.first_t_s = first_t_us / 1e6
                 st.last_t_s = last_t / 1e6
             names = self._names
-            for mid, c in enumerate(counts):
-                if c:
-                    st.by_type[names[mid]] = st.by_type.get(names[mid], 0) + c
+            for mid in sorted(counts):
+                st.by_type[names[mid]] = st.by_type.get(names[mid], 0) + counts[mid]
 
 
 # ---------------------------------------------------------------------------------------

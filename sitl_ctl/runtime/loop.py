@@ -49,7 +49,6 @@ tests, on wall-clock flights.
 """
 from __future__ import annotations
 
-import asyncio
 import ctypes
 import math
 import os
@@ -235,6 +234,8 @@ class WallClockTicker:
             self._timer = _TimerFd()
         if self.clock() >= deadline:
             return
+        import asyncio  # in the async code only: a replay imports this module for check_rate
+
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
         fd = self._timer.fd
@@ -253,6 +254,8 @@ class WallClockTicker:
 
     async def _wait_sleep(self, deadline: float) -> None:
         # Portable fallback: coarse sleep, then yield to the loop until the deadline passes.
+        import asyncio
+
         coarse = deadline - self.clock() - 1.5e-3
         if coarse > 0:
             await asyncio.sleep(coarse)
@@ -312,6 +315,8 @@ class LockstepTicker:
             self._event.set()
 
     async def wait(self) -> float:
+        import asyncio
+
         if self._event is None:
             self._event = asyncio.Event()
         self.timed_out = False
@@ -380,6 +385,8 @@ class realtime_priority:
 async def run_fixed_rate(ticker: Ticker, tick: Callable[[float], float | Awaitable[float]],
                          should_stop: Callable[[], bool]) -> LoopStats:
     """Call ``tick(wake_s) -> latency_s`` on every tick until ``should_stop()``."""
+    import asyncio
+
     ticker.start()
     try:
         while not should_stop():
