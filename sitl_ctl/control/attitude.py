@@ -53,6 +53,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sitl_ctl import _jit
 from sitl_ctl._jit import jit
 
 __all__ = [
@@ -301,6 +302,29 @@ def _norm2_jet(x, y, xd, yd, xdd, ydd):
     return r, rd, rdd
 
 
+def _filled3(a, b, c):
+    out = np.empty(3)
+    out[0], out[1], out[2] = a, b, c
+    return out
+
+
+def _filled4(a, b, c, d):
+    out = np.empty(4)
+    out[0], out[1], out[2], out[3] = a, b, c, d
+    return out
+
+
+def _listed(*x):
+    return np.array(x)
+
+
+# A fresh float64 vector of scalars: compiled, filled in place (numba builds a list for
+# np.array((...)) first); interpreted, np.array of the tuple (one call instead of four
+# element stores). The same values either way.
+_vec3 = jit(_filled3) if _jit.JIT_ENABLED else _listed
+_vec4 = jit(_filled4) if _jit.JIT_ENABLED else _listed
+
+
 @jit
 def _qmul(p0, p1, p2, p3, q0, q1, q2, q3):
     """P ⊙ Q (2.20) on scalars (no array: the interpreted kernel pays for every element access)."""
@@ -445,19 +469,19 @@ def desired_attitude_kernel(mu_d, mu_d_dot, mu_d_ddot, g, u_given, yaw, yaw_rate
         d0, d1, d2, d3 = q0, q1, q2, 0.0
         e0, e1, e2, e3 = q0d, q1d, q2d, 0.0
         f0, f1, f2, f3 = q0dd, q1dd, q2dd, 0.0
-    q_d = np.array([d0, d1, d2, d3])
-    q_d_dot = np.array([e0, e1, e2, e3])
-    q_d_ddot = np.array([f0, f1, f2, f3])
+    q_d = _vec4(d0, d1, d2, d3)
+    q_d_dot = _vec4(e0, e1, e2, e3)
+    q_d_ddot = _vec4(f0, f1, f2, f3)
 
     # omega_d = vec(2 Q_d^-1 ⊙ Q_d') (D.1); omega_d' = vec(2 Q_d^-1 ⊙ Q_d'') (module docstring)
     w0, w1, w2 = _vec_of_2conj_mul(d0, d1, d2, d3, e0, e1, e2, e3)
-    omega_d = np.array([w0, w1, w2])
+    omega_d = _vec3(w0, w1, w2)
     w0, w1, w2 = _vec_of_2conj_mul(d0, d1, d2, d3, f0, f1, f2, f3)
-    omega_d_dot = np.array([w0, w1, w2])
+    omega_d_dot = _vec3(w0, w1, w2)
 
     # mu_d_eff = g e3 - f, back in NED: f_ned = R_z(psi) f_r (x = c xr - s yr, y = s xr + c yr)
-    mu_eff = np.array([-(c * hx - s * hy), -(s * hx + c * hy), g - fz])
-    mu_eff_dot = np.array([-(cd * hx + c * hxd - sd * hy - s * hyd), -(sd * hx + s * hxd + cd * hy + c * hyd), -fzd])
+    mu_eff = _vec3(-(c * hx - s * hy), -(s * hx + c * hy), g - fz)
+    mu_eff_dot = _vec3(-(cd * hx + c * hxd - sd * hy - s * hyd), -(sd * hx + s * hxd + cd * hy + c * hyd), -fzd)
     return DesiredAttitude(q_d, q_d_dot, q_d_ddot, omega_d, omega_d_dot, u, ud, udd, mu_eff, mu_eff_dot,
                            tilt_limited, fz_guard, thrust_floor, False)
 
