@@ -355,15 +355,20 @@ def bench_startup(workdir: Path, repeats: int = 3) -> dict[str, Any]:
     import subprocess
 
     cmd = [sys.executable, "-m", "sitl_ctl.cli"]
+    # Bytecode cached, as an installed package has it, even where the environment turns
+    # its writing off (PYTHONDONTWRITEBYTECODE): in a private folder, not in the tree.
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    env.setdefault("PYTHONPYCACHEPREFIX", str(workdir / "pycache"))
 
     def timed(args) -> float:
         t0 = time.perf_counter()
-        subprocess.run(cmd + args, check=True, capture_output=True, timeout=600)
+        subprocess.run(cmd + args, check=True, capture_output=True, timeout=600, env=env)
         return time.perf_counter() - t0
 
     log_dir = workdir / "startup_fly"
     subprocess.run(cmd + ["fly", "--duration", "2", "--log-dir", str(log_dir)], check=True, capture_output=True,
-                   timeout=600)
+                   timeout=600, env=env)
     tlog = str(next(log_dir.glob("*.tlog")))
     timed(["replay", tlog])  # bytecode and kernel caches warm, as after any first run
     helps = sorted(timed(["--help"]) for _ in range(repeats))
