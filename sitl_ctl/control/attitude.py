@@ -143,19 +143,22 @@ def h_jet(x, xd, xdd, eps1, eps2):
     d2h[v, v] = -eps2 Delta^3 (2 (x.v) v + (v.v) x) + 3 eps2^2 Delta^5 (x.v)^2 x    (4.133)
     Returns a (3, 3) array: rows h, h', h''.
     """
-    s = eps1 + eps2 * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+    x0, x1, x2 = x[0], x[1], x[2]  # each element read once (an interpreted read is costly)
+    v0, v1, v2 = xd[0], xd[1], xd[2]
+    s = eps1 + eps2 * (x0 * x0 + x1 * x1 + x2 * x2)
     d = 1.0 / math.sqrt(s)
     a = eps2 * d * d * d
     b = 3.0 * eps2 * eps2 * d * d * d * d * d
-    xv = x[0] * xd[0] + x[1] * xd[1] + x[2] * xd[2]
-    xa = x[0] * xdd[0] + x[1] * xdd[1] + x[2] * xdd[2]
-    vv = xd[0] * xd[0] + xd[1] * xd[1] + xd[2] * xd[2]
+    xv = x0 * v0 + x1 * v1 + x2 * v2
+    xa = x0 * xdd[0] + x1 * xdd[1] + x2 * xdd[2]
+    vv = v0 * v0 + v1 * v1 + v2 * v2
     out = np.empty((3, 3))
     for i in range(3):
-        out[0, i] = d * x[i]
-        out[1, i] = d * xd[i] - a * xv * x[i]
-        out[2, i] = (d * xdd[i] - a * xa * x[i]
-                     - a * (2.0 * xv * xd[i] + vv * x[i]) + b * xv * xv * x[i])
+        xi, vi = x[i], xd[i]
+        out[0, i] = d * xi
+        out[1, i] = d * vi - a * xv * xi
+        out[2, i] = (d * xdd[i] - a * xa * xi
+                     - a * (2.0 * xv * vi + vv * xi) + b * xv * xv * xi)
     return out
 
 
