@@ -184,7 +184,7 @@ def build_controller(kind: ControllerKind | str, vehicle: VehicleParams, preset:
                      options: ControllerOptions = ControllerOptions(),
                      overrides: Mapping | None = None) -> Controller:
     kind = ControllerKind(kind)
-    _ensure_registered()
+    _ensure_registered(kind)
     if kind not in _FACTORIES:
         raise ParamError(f"controller {kind.value!r} is not available")
     preset = preset or DEFAULT_PRESET[kind]
@@ -196,10 +196,19 @@ def build_controller(kind: ControllerKind | str, vehicle: VehicleParams, preset:
     return getattr(importlib.import_module(module), attr)(vehicle, gains, options)
 
 
-def _ensure_registered() -> None:
-    # Each controller module registers itself on import; import the known ones.
-    for mod in ("sitl_ctl.control.two_step", "sitl_ctl.control.four_step",
-                "sitl_ctl.control.cascade", "sitl_ctl.control.se3"):
+# The module of each controller, which registers it (factory, default preset) on import.
+_MODULES: dict[ControllerKind, str] = {
+    ControllerKind.TWO_STEP: "sitl_ctl.control.two_step",
+    ControllerKind.FOUR_STEP: "sitl_ctl.control.four_step",
+    ControllerKind.CASCADE: "sitl_ctl.control.cascade",
+    ControllerKind.SE3: "sitl_ctl.control.se3",
+}
+
+
+def _ensure_registered(kind: ControllerKind | None = None) -> None:
+    """Import the controller modules (each registers itself): only ``kind``'s when given,
+    so that building one controller does not pay for importing the other three."""
+    for mod in ([_MODULES[kind]] if kind in _MODULES else _MODULES.values()):
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:
