@@ -17,13 +17,12 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from enum import Enum
-from importlib import resources
 from pathlib import Path
 from typing import Mapping
 
 from sitl_ctl.contracts import Controller
 from sitl_ctl.model.params import VehicleParams
-from sitl_ctl.params import ParamError, read_packaged_toml, read_toml
+from sitl_ctl.params import ParamError, packaged_data, read_packaged_toml, read_toml
 
 
 class ControllerKind(str, Enum):
@@ -159,7 +158,7 @@ def output_preset(kind: ControllerKind | str, output: str) -> str | None:
 
 
 def packaged_presets() -> list[str]:
-    folder = resources.files("sitl_ctl") / "data" / "gains"
+    folder = packaged_data() / "gains"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
@@ -185,7 +184,7 @@ def build_controller(kind: ControllerKind | str, vehicle: VehicleParams, preset:
                      options: ControllerOptions = ControllerOptions(),
                      overrides: Mapping | None = None) -> Controller:
     kind = ControllerKind(kind)
-    _ensure_registered()
+    _ensure_registered(kind)
     if kind not in _FACTORIES:
         raise ParamError(f"controller {kind.value!r} is not available")
     preset = preset or DEFAULT_PRESET[kind]
@@ -197,10 +196,19 @@ def build_controller(kind: ControllerKind | str, vehicle: VehicleParams, preset:
     return getattr(importlib.import_module(module), attr)(vehicle, gains, options)
 
 
-def _ensure_registered() -> None:
-    # Each controller module registers itself on import; import the known ones.
-    for mod in ("sitl_ctl.control.two_step", "sitl_ctl.control.four_step",
-                "sitl_ctl.control.cascade", "sitl_ctl.control.se3"):
+# The module of each controller, which registers it (factory, default preset) on import.
+_MODULES: dict[ControllerKind, str] = {
+    ControllerKind.TWO_STEP: "sitl_ctl.control.two_step",
+    ControllerKind.FOUR_STEP: "sitl_ctl.control.four_step",
+    ControllerKind.CASCADE: "sitl_ctl.control.cascade",
+    ControllerKind.SE3: "sitl_ctl.control.se3",
+}
+
+
+def _ensure_registered(kind: ControllerKind | None = None) -> None:
+    """Import the controller modules (each registers itself): only ``kind``'s when given,
+    so that building one controller does not pay for importing the other three."""
+    for mod in ([_MODULES[kind]] if kind in _MODULES else _MODULES.values()):
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:
