@@ -33,15 +33,84 @@ def choose(compiled: bool) -> bool:
     return JIT_ENABLED
 
 
+def source_cache_dir(base: str | None = None, root: str | None = None) -> str | None:
+    """numba's cache folder for this exact package source: ``base`` (default
+    ``$NUMBA_CACHE_DIR``, else ``$XDG_CACHE_HOME/sitl_ctl/numba``, else
+    ``~/.cache/sitl_ctl/numba``) / a hash of every ``.py`` file of the package.
+
+    numba invalidates a cached kernel only when the file that defines it changes, not when a
+    kernel it calls in another module does (four-step and two-step call
+    ``control/attitude.py``; the tlog scanner calls ``link/framing.py``): after an edit or an
+    upgrade it would run the old machine code. Keyed by the whole source, a changed package
+    compiles afresh into a new folder. None if the folder cannot be made (numba's own default,
+    ``__pycache__`` beside the sources, is then used). ``root``: the package folder (tests)."""
+    import hashlib
+
+    root = root or os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for d, dirs, files in os.walk(root):
+        dirs[:] = sorted(x for x in dirs if x != "__pycache__")
+        for f in sorted(files):
+            if f.endswith(".py"):
+                path = os.path.join(d, f)
+                h.update(os.path.relpath(path, root).replace(os.sep, "/").encode() + b"\0")
+                with open(path, "rb") as fh:
+                    h.update(fh.read())
+    if base is None:
+        base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
+            os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "sitl_ctl", "numba")
+    digest = h.hexdigest()[:16]
+    # a child process inherits the folder its parent chose (os.environ): the same source, kept
+    path = base if os.path.basename(os.path.normpath(base)) == digest else os.path.join(base, digest)
+    try:
+        os.makedirs(path, exist_ok=True)
+        if not os.access(path, os.W_OK):
+            return None
+        os.utime(path)  # in use: the newest
+    except OSError:
+        return None
+    _prune(os.path.dirname(path), keep=path)
+    return path
+
+
+_KEEP_SOURCES = 4  # cache folders of other sources kept (the most recently used)
+_PRUNE_AFTER_S = 3600.0  # and none younger than this is removed (another process may be compiling into it)
+
+
+def _prune(base: str, keep: str) -> None:
+    """Remove the cache folders of older sources under ``base`` (each edit of the package
+    makes a new one, a few MB to tens of MB): all but the ``_KEEP_SOURCES`` most recently
+    used, and only those unused for ``_PRUNE_AFTER_S``."""
+    import shutil
+    import time
+
+    try:
+        entries = [e for e in os.scandir(base) if e.is_dir() and len(e.name) == 16 and e.path != keep
+                   and all(c in "0123456789abcdef" for c in e.name)]
+        entries.sort(key=lambda e: e.stat().st_mtime, reverse=True)
+        now = time.time()
+        for e in entries[_KEEP_SOURCES:]:
+            if now - e.stat().st_mtime > _PRUNE_AFTER_S:
+                shutil.rmtree(e.path, ignore_errors=True)
+    except OSError:
+        pass
+
+
 def jit(fn):
-    """Compile ``fn`` with numba (cached on disk), or return it unchanged."""
+    """Compile ``fn`` with numba (cached on disk, in ``source_cache_dir()``), or return it unchanged."""
     global _fixed, _numba, JIT_ENABLED
     _fixed = True
     if JIT_ENABLED and _numba is None:
+        cache = source_cache_dir()
+        if cache is not None:  # read by numba's config when it is imported
+            os.environ["NUMBA_CACHE_DIR"] = cache
         try:  # numba is a declared dependency; the fallback serves a broken install
             import numba as _numba
         except ImportError:  # pragma: no cover
             JIT_ENABLED = False
+        else:
+            if cache is not None:  # numba imported earlier by someone else: its config, set now
+                _numba.config.CACHE_DIR = cache
     if not JIT_ENABLED:
         return fn
     return _numba.njit(cache=True, nogil=True)(fn)

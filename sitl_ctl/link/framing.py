@@ -108,9 +108,8 @@ def k_frame(buf, s, n, extra):
     code: 0 good, 1 short (runs past n), 2 no magic byte at s, 3 bad CRC, 4 unknown id
     (CRC uncheckable); ``end`` (one past the frame) is set for 0, 3 and 4.
 
-    The tlog reader's kernels (replay/tlog.py) compile this in: numba's on-disk cache of a
-    kernel does not notice an edit to a function of another file, so after changing this
-    one clear the caches (``find sitl_ctl -name '*.nbi' -delete``)."""
+    The tlog reader's kernels (replay/tlog.py) compile this in (their cache folder is keyed
+    by the whole package source, ``_jit.source_cache_dir``, so an edit here recompiles them)."""
     if s + 8 > n:  # shorter than the shortest frame (v1, empty payload)
         return 1, 0, 0, 0, 0, 0
     magic = buf[s]
