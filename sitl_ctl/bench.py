@@ -44,8 +44,10 @@ import numpy as np
 
 # Goals: (section, key, comparison, value, unit/label).
 GOALS = {
-    "two-step": ("<", 100.0, "µs median"),
-    "four-step": ("<", 150.0, "µs median"),
+    "two-step": ("<=", 20.0, "µs median"),  # every controller step
+    "four-step": ("<=", 20.0, "µs median"),
+    "cascade": ("<=", 20.0, "µs median"),
+    "se3": ("<=", 20.0, "µs median"),
     "estimator": ("<", 20.0, "µs median"),
     "sim": (">=", 50.0, "× real time"),
     "replay_rt": (">=", 100.0, "× real time"),
@@ -443,6 +445,8 @@ def check_goals(r: dict) -> dict[str, dict]:
     measured = {
         "two-step": _get(r, "controllers", "two-step", "median_us"),
         "four-step": _get(r, "controllers", "four-step", "median_us"),
+        "cascade": _get(r, "controllers", "cascade", "median_us"),
+        "se3": _get(r, "controllers", "se3", "median_us"),
         "estimator": _get(r, "estimator", "median_us"),
         "sim": _get(r, "sim", "sampled", "realtime_factor"),
         "replay_rt": _get(r, "replay", "realtime_factor"),

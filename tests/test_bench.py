@@ -24,7 +24,7 @@ def test_quick_bench_runs_and_writes_the_json(tmp_path):
         assert key in data, key
     for key in ("cpu", "cores", "python", "numpy", "numba"):
         assert key in data["machine"]
-    for goal in ("two-step", "four-step", "estimator", "sim", "replay_rt", "replay_ratio", "loop_rate",
+    for goal in ("two-step", "four-step", "cascade", "se3", "estimator", "sim", "replay_rt", "replay_ratio", "loop_rate",
                  "loop_jitter", "loop_overruns"):
         assert set(data["goals"][goal]) == {"value", "goal", "met"}
     # every section either measured something or says why not
