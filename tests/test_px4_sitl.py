@@ -97,6 +97,13 @@ def test_px4_hover_and_circle_in_offboard_with_auto_altitude(px4_airborne, tmp_p
     assert "COM_OF_LOSS_T" in d["preflight"]["params"] and "PX4 leaves OFFBOARD" in d["preflight"]["px4_offboard"]
     assert d["preflight"]["released_to"] == "LOITER" and px4.flight_mode() == "HOLD"
     assert d["rmse_position_m"] < HOVER_RMSE_M and d["rmse_altitude_m"] < ALT_RMSE_M
+    # the tlog replayed: every rates command reproduced (the neutral setpoints streamed before
+    # the OFFBOARD switch and during the release are not ticks)
+    from sitl_ctl.replay.engine import replay_file
+
+    r = replay_file(next((tmp_path / "hover").glob("*.tlog")))
+    print("px4 hover replay:", r["recorded_commands"], "recorded commands,", r["commands_equal"], "equal")
+    assert r["recorded_commands"] > 500 and r["commands_equal"] == r["recorded_commands"], r.get("first_difference")
     d = _fly(px4, tmp_path / "circle", duration_s=12.0, trajectory="circle")
     print(f"px4 circle: rmse {d['rmse_position_m']:.3f} m  max {d['max_position_error_m']:.3f} m  "
           f"alt rmse {d['rmse_altitude_m']:.3f} m  {d['end_detail']}")

@@ -715,3 +715,14 @@ def test_an_ecf_replay_gives_the_same_bits_every_time(tmp_path):
     a, b = (r["_runlog"].arrays() for r in runs)
     assert len(a["t_s"]) > 20 and set(a) == set(b)
     assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a if a[k].dtype.kind == "f")
+
+
+def test_px4_neutral_setpoints_are_not_ticks():
+    """PX4's neutral setpoint (attitude and thrust, body rates ignored), streamed before the
+    OFFBOARD switch and during the release, is not a tick's command; a rates command is."""
+    from sitl_ctl.link.encode import attitude_target_rates
+    from sitl_ctl.link.px4 import neutral_setpoint
+    from sitl_ctl.runtime.pipeline import is_command
+
+    assert not is_command(neutral_setpoint(1, 1, 0.3, 0.5))
+    assert is_command(attitude_target_rates(1, 1, [0.1, 0.0, -0.2], 0.5, 10))

@@ -129,6 +129,17 @@ def test_hover_holds_position_and_hands_back(arducopter_hover):
     print("hover rmse", d["rmse_position_m"], "max", d["max_position_error_m"], "overruns", d["loop"]["overruns"])
     assert d["rmse_position_m"] < 0.1 and d["max_position_error_m"] < 0.2
     _assert_handed_back(f, t_exit, alt0)
+    _assert_replays(next((f.log_dir / "hover" / "log").glob("*.tlog")))
+
+
+def _assert_replays(tlog):
+    """The real autopilot's tlog replayed: every command the flight sent, reproduced."""
+    from sitl_ctl.replay.engine import replay_file
+
+    r = replay_file(tlog)
+    print("replay", r["recorded_commands"], "recorded commands,", r["commands_equal"], "equal; max diff",
+          r["max_abs_command_diff"])
+    assert r["recorded_commands"] > 500 and r["commands_equal"] == r["recorded_commands"], r.get("first_difference")
 
 
 # bounds ~2.5 x what these printed here (circle 0.082 / 0.123 m, figure-8 0.025 / 0.048 m; a

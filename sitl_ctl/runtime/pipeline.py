@@ -273,10 +273,12 @@ class AnchoredReference:
 
 
 def is_command(msg) -> bool:
-    """True for a message a control tick sends (a release is not one: all channels released)."""
+    """True for a message a control tick sends. Not one: a release (all channels released),
+    nor PX4's neutral setpoint (attitude and thrust, body rates ignored: ``link.px4``),
+    streamed before the OFFBOARD switch and during the release."""
     t = msg.get_type()
     if t == "SET_ATTITUDE_TARGET":
-        return True
+        return msg.type_mask == out_mod.encode.ATTITUDE_TARGET_RATES_MASK
     if t == "RC_CHANNELS_OVERRIDE":
         return not out_mod.is_release(msg)
     return False
