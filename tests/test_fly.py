@@ -360,3 +360,12 @@ def test_rates_switch_from_stabilize_keeps_the_thrust(tmp_path):
     assert modes[0] == 0 and modes[-1] == 20  # it did switch STABILIZE -> GUIDED_NOGPS
     assert np.max(np.abs(alt - alt0)) < _handover_alt_bound_m(3.0)
     assert thr and max(p for _, p in thr) - min(p for _, p in thr) <= 3  # % of max thrust: no step
+
+
+def test_our_sysid_equal_to_the_vehicle_s_is_refused(tmp_path):
+    """--sysid set to the vehicle's own id: preflight fails with the reason, nothing is sent."""
+    from sitl_ctl.runtime.fly import run_fly
+
+    d = run_fly(sysid=1, duration_s=1.0, trajectory="hover", log_dir=tmp_path)
+    assert d["end_reason"] == "preflight_failed" and "vehicle's own system id" in d["end_detail"], d["end_detail"]
+    assert d["ticks"] == 0

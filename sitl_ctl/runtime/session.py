@@ -430,6 +430,10 @@ class Session:
         self.preflight["vehicle"] = info.describe()
         if info.type_name not in ("QUADROTOR",):
             raise PreflightError(f"vehicle is a {info.type_name}, this controller flies a quadrotor")
+        if info.system_id == self.opts.sysid:  # our frames would pass for the vehicle's own
+            raise PreflightError(f"--sysid {self.opts.sysid} is the vehicle's own system id: our commands and "
+                                 "heartbeats would pass for the vehicle's (and its tlog could not tell them apart); "
+                                 "use a ground station's id (255, the default, or the vehicle's MAV_GCS_SYSID)")
         if info.is_ardupilot:
             params, restore = await pf.read_ardupilot(link, self.mode, self.opts.sysid, self.opts.motors_handover)
             self._servo_restore = None if self.cfg.dry_run else restore  # a dry run switches nothing
