@@ -146,6 +146,31 @@ def test_compiled_angles_encoder_equals_the_python_one_bit_for_bit():
     assert ours[1:] == ref[1:]
 
 
+def test_the_stick_math_compiled_equals_it_interpreted():
+    """``_unit_axis_in_heading_frame`` and ``_lean_from_axis``, shared by the compiled
+    sticks and the Python path, give CPython's bits compiled: near the horizontal, at
+    ANGLE_MAX's edge and past it, on random axes and limits."""
+    rng = np.random.default_rng(63)
+    axis, lean = encode._unit_axis_in_heading_frame, encode._lean_from_axis
+    axis_py, lean_py = getattr(axis, "py_func", axis), getattr(lean, "py_func", lean)
+    for k in range(20000):
+        q = rng.normal(size=4)
+        w, x, y, z = (q / np.linalg.norm(q)).tolist()
+        yaw = float(rng.uniform(-7.0, 7.0))
+        got = axis(w, x, y, z, yaw)
+        assert got == axis_py(w, x, y, z, yaw)
+        a = float(rng.uniform(0.05, math.radians(85.0)))
+        zx, zy, zz = got
+        if k % 3 == 0:  # at or past the horizontal
+            zz = float(rng.choice([0.0, 1e-9, -0.5, 1e-12]))
+        elif k % 3 == 1:  # a tilt within a few ulp of ANGLE_MAX
+            h = math.hypot(zx, zy)
+            if h > 0.0:
+                zz = h / math.tan(a) * (1.0 + float(rng.choice([-1e-15, 0.0, 1e-15])))
+        assert lean(zx, zy, zz, a, math.tan(a)) == lean_py(zx, zy, zz, a, math.tan(a))
+    assert lean(0.0, 0.0, 0.0, 0.5, math.tan(0.5)) == lean_py(0.0, 0.0, 0.0, 0.5, math.tan(0.5))
+
+
 def test_compiled_angles_from_the_attitude_equal_the_python_steps():
     """``AnglesEncoder.encode_attitude`` (heading and yaw rate from Q in ``_k_angles``)
     against ``angles_command``'s Python steps: ``euler_of``, ``euler_yaw_rate``, ``encode``

@@ -192,7 +192,13 @@ def _axis_in_heading_frame(q_d, yaw_rad: float) -> tuple[float, float, float]:
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if n < 1e-6:
         raise CommandError("q_d has zero norm")
-    w, x, y, z = w / n, x / n, y / n, z / n
+    return _unit_axis_in_heading_frame(w / n, x / n, y / n, z / n, float(yaw_rad))
+
+
+@jit
+def _unit_axis_in_heading_frame(w, x, y, z, yaw_rad):
+    """``_axis_in_heading_frame`` of the unit quaternion (w, x, y, z), unchecked: compiled,
+    so that ``_k_sticks`` computes it with the same code."""
     zx = 2.0 * (x * z + w * y)
     zy = 2.0 * (y * z - w * x)
     zz = 1.0 - 2.0 * (x * x + y * y)
@@ -234,11 +240,13 @@ def lean_sticks(q_d, yaw_now_rad: float, angle_max_rad: float) -> tuple[float, f
     return _lean_from_axis(*_axis_in_heading_frame(q_d, yaw_now_rad), a, math.tan(a))
 
 
-def _lean_from_axis(zx: float, zy: float, zz: float, a: float, lim: float) -> tuple[float, float, float, float]:
+@jit
+def _lean_from_axis(zx, zy, zz, a, lim):
     """``lean_sticks`` from the axis in the heading frame, ``a`` the capped ANGLE_MAX and
-    ``lim`` = tan(a)."""
+    ``lim`` = tan(a): (roll_in, pitch_in, roll_rad, pitch_rad). Compiled, and called by
+    ``_k_sticks`` too."""
     # |t| as the square root of the sum of squares (correctly rounded in CPython and in
-    # numba alike, unlike math.hypot's last bit), so that _k_sticks gives these bits
+    # numba alike, unlike math.hypot's last bit): the same bits interpreted
     if zz <= 1e-9:
         h = math.sqrt(zx * zx + zy * zy)
         tx, ty = (-zx / h * lim, -zy / h * lim) if h > 0.0 else (0.0, 0.0)
@@ -300,30 +308,10 @@ def _k_sticks(q_d, yaw_now, yaw_rate, has_yaw, P):
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if n < 1e-6:
         return False, 0.0, 0.0, 0, 0, 0
-    w, x, y, z = w / n, x / n, y / n, z / n
-    # Q_d's body z axis, z = R(Q_d)^T e3 (2.31), in the heading frame: h = Rz(-yaw) z
-    bx = 2.0 * (x * z + w * y)
-    by = 2.0 * (y * z - w * x)
-    zz = 1.0 - 2.0 * (x * x + y * y)
-    c, s = math.cos(yaw_now), math.sin(yaw_now)
-    zx, zy = c * bx + s * by, -s * bx + c * by
-    a, lim = P[0], P[1]
-    # _lean_from_axis: t shortened to ANGLE_MAX keeping its direction
-    if zz <= 1e-9:
-        h = math.sqrt(zx * zx + zy * zy)
-        if h > 0.0:
-            tx, ty = -zx / h * lim, -zy / h * lim
-        else:
-            tx, ty = 0.0, 0.0
-    else:
-        tx, ty = -zx / zz, -zy / zz
-        h = math.sqrt(tx * tx + ty * ty)
-        if h > lim:
-            tx, ty = tx * lim / h, ty * lim / h
-    # rc_input_to_roll_pitch inverted (lean_sticks)
-    pitch = -math.atan(tx)
-    roll = math.atan(math.cos(pitch) * ty)
-    u_roll, u_pitch = math.atan(ty) / a, -math.atan(tx) / a
+    # Q_d's body z axis, z = R(Q_d)^T e3 (2.31), in the heading frame, then the sticks
+    # (rc_input_to_roll_pitch inverted, t shortened to ANGLE_MAX keeping its direction)
+    zx, zy, zz = _unit_axis_in_heading_frame(w / n, x / n, y / n, z / n, yaw_now)
+    u_roll, u_pitch, roll, pitch = _lean_from_axis(zx, zy, zz, P[0], P[1])
     u_yaw = 0.0
     if has_yaw:  # input_expo_inverse (ardupilot.py)
         u_yaw = min(1.0, max(-1.0, yaw_rate / P[2]))
