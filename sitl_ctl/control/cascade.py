@@ -38,7 +38,7 @@ from typing import Mapping
 import numpy as np
 
 from sitl_ctl._jit import jit
-from sitl_ctl.control.common import Inputs, YawMode, record_dtype, thrust_arg, unit_q, yaw_mode_of
+from sitl_ctl.control.common import Inputs, YawMode, record_dtype, record_of, thrust_arg, unit_q, yaw_mode_of
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qinv, qmul
@@ -354,19 +354,20 @@ def cascade_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_ac
     """Check, evaluate the cascade, and with dt > 0 advance the PID state M. ``theta`` is empty
     (no adaptive estimate). Returns a CascadeOutput record (1,)."""
     o = np.zeros(1, dtype=CascadeOutput)
-    r = o[0]
-    P0 = P[0]
+    r = record_of(o)
+    P0 = record_of(P)
     code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 0)
     S = M.copy()
     if code == VALID:
         Q = unit_q(q)
         x = Inputs(t, p, v, Q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n)
-        _cascade(r, x, P0, M[0], dt, S[0])
-        if not _finite_record(r, S[0]):  # never emit NaN
+        S0 = record_of(S)
+        _cascade(r, x, P0, record_of(M), dt, S0)
+        if not _finite_record(r, S0):  # never emit NaN
             code = BAD_RESULT
     if code != VALID:
         o = np.zeros(1, dtype=CascadeOutput)
-        r = o[0]
+        r = record_of(o)
         safe_output_into(r, thrust_n, P0.mass, P0.g, code)
         return o
     if dt > 0.0:

@@ -87,7 +87,7 @@ from sitl_ctl._jit import jit
 from sitl_ctl.control import attitude as att
 from sitl_ctl.control import nn
 from sitl_ctl.control.common import (Derivatives, Inputs, LazyInternals, ThetaInMemory, YawMode, derivatives_of,
-                                     record_dtype, thrust_arg, unit_q, yaw_mode_of)
+                                     record_dtype, record_of, thrust_arg, unit_q, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_ib, qerr, qmul
@@ -520,8 +520,8 @@ def four_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_
     """Check, evaluate (4.9)-(4.78) at theta (clipped to its band), and with dt > 0 advance M:
     theta by Euler (ZOH) and projection, the "filtered" derivatives. Returns a FourStepOutput (1,)."""
     o = np.zeros(1, dtype=FourStepOutput)
-    r = o[0]
-    P0, M0 = P[0], M[0]
+    r = record_of(o)
+    P0, M0 = record_of(P), record_of(M)
     code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, P0.n_theta)
     if code == VALID:
         Q = unit_q(q)
@@ -534,7 +534,7 @@ def four_step_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_
             code = BAD_RESULT
     if code != VALID:
         o = np.zeros(1, dtype=FourStepOutput)  # nothing of a failed evaluation leaks out
-        r = o[0]
+        r = record_of(o)
         _safe_output(r, thrust_n, P0.mass, P0.g, code)
         return o
     if not math.isnan(thrust_n):

@@ -46,7 +46,7 @@ import numpy as np
 
 from sitl_ctl._jit import jit
 from sitl_ctl.control.cascade import baseline_output, rotation_to_q, safe_output_into
-from sitl_ctl.control.common import Inputs, YawMode, record_dtype, thrust_arg, unit_q, yaw_mode_of
+from sitl_ctl.control.common import Inputs, YawMode, record_dtype, record_of, thrust_arg, unit_q, yaw_mode_of
 from sitl_ctl.control.domain import BAD_RESULT, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
 from sitl_ctl.frames import R_bi
@@ -250,8 +250,8 @@ def se3_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, t
     """Check and evaluate Lee et al.'s law (no state: ``theta`` empty, ``M`` and ``dt`` unused,
     kept for the common kernel interface). Returns an SE3Output record (1,)."""
     o = np.zeros(1, dtype=SE3Output)
-    r = o[0]
-    P0 = P[0]
+    r = record_of(o)
+    P0 = record_of(P)
     code = check_inputs(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, thrust_n, theta, 0)
     if code == VALID:
         Q = unit_q(q)
@@ -260,7 +260,7 @@ def se3_kernel(t, p, v, q, w, p_d, v_d, a_d, j_d, s_d, yaw, yaw_rate, yaw_acc, t
             code = BAD_RESULT
     if code != VALID:
         o = np.zeros(1, dtype=SE3Output)
-        r = o[0]
+        r = record_of(o)
         safe_output_into(r, thrust_n, P0.mass, P0.g, code)
     return o
 
