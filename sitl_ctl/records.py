@@ -8,15 +8,42 @@ arrays and consumers never write into them.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 
 import numpy as np
+
+
+def _quick_init(cls):
+    """Give a frozen slots dataclass an ``__init__`` that stores each field through its slot
+    descriptor: what the generated one does (fields in order, the same defaults and
+    default factories, the instance as frozen afterwards), at about half the cost of its
+    ``object.__setattr__`` call per field -- several records are built every control tick."""
+    params, body, env = [], [], {"_new_default": MISSING}
+    for i, f in enumerate(fields(cls)):
+        env[f"_set{i}"] = cls.__dict__[f.name].__set__
+        if f.default is not MISSING:
+            env[f"_dflt{i}"] = f.default
+            params.append(f"{f.name}=_dflt{i}")
+        elif f.default_factory is not MISSING:
+            env[f"_fact{i}"] = f.default_factory
+            params.append(f"{f.name}=_new_default")
+            body.append(f"    if {f.name} is _new_default: {f.name} = _fact{i}()")
+        else:
+            params.append(f.name)
+        body.append(f"    _set{i}(self, {f.name})")
+    src = f"def __init__(self, {', '.join(params)}):\n" + "\n".join(body) + "\n"
+    exec(src, env)  # noqa: S102 -- as dataclasses builds its own __init__
+    init = env["__init__"]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    cls.__init__ = init
+    return cls
 
 # ---------------------------------------------------------------------------------------
 # Measurements (what a source yields: MAVLink link, tlog replay, or the simulator)
 # ---------------------------------------------------------------------------------------
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     """6-axis IMU in the body frame (x forward, y right, z down)."""
@@ -26,6 +53,7 @@ class ImuSample:
     accel_m_s2: np.ndarray  # (3,) specific force: reads -g e3 in body axes when level at rest
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class MagSample:
     """3-axis magnetometer in the body frame; only the direction is used (any unit)."""
@@ -34,6 +62,7 @@ class MagSample:
     field_body: np.ndarray  # (3,)
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class GpsSample:
     """A GNSS fix. Position is geodetic; velocity NED when the receiver gives it."""
@@ -47,6 +76,7 @@ class GpsSample:
     satellites: int = 10
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class LocalPositionSample:
     """Position/velocity already in a local NED frame (LOCAL_POSITION_NED, or sim truth)."""
@@ -56,6 +86,7 @@ class LocalPositionSample:
     v_ned_m_s: np.ndarray
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class AttitudeSample:
     """The autopilot's own attitude estimate (ATTITUDE_QUATERNION), for comparison."""
@@ -65,6 +96,7 @@ class AttitudeSample:
     omega_rad_s: np.ndarray  # (3,) body rates
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class RcSample:
     """The pilot's RC inputs, PWM in microseconds, channel 1 at index 0."""
@@ -78,6 +110,7 @@ class RcSample:
 # ---------------------------------------------------------------------------------------
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class VehicleState:
     """The state the controllers see: (P, V, Q, omega) of (4.1)-(4.4)."""
@@ -106,6 +139,7 @@ class VehicleState:
 # ---------------------------------------------------------------------------------------
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class ControlOutput:
     """One controller step's result.
@@ -126,6 +160,7 @@ class ControlOutput:
     internals: dict[str, np.ndarray | float] = field(default_factory=dict)
 
 
+@_quick_init
 @dataclass(frozen=True, slots=True)
 class ReferenceSample:
     """P_d and its derivatives at t (Assumption 2 needs V_d up to its third derivative).

@@ -45,7 +45,7 @@ import numpy as np
 from sitl_ctl.control.registry import DEFAULT_CONTROLLER
 from sitl_ctl.link.framing import FramePacker
 from sitl_ctl.replay.accuracy import JUDGED_TYPES, AttitudeJudge
-from sitl_ctl.replay.tlog import TlogReader, TlogStats, TlogWriter, pymavlink_parse_rate
+from sitl_ctl.replay.tlog import FrameHeader, TlogReader, TlogStats, TlogWriter, pymavlink_parse_rate
 from sitl_ctl.runtime.outputs import OutputMode
 
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
@@ -515,6 +515,8 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
                     next_tick_s = next_tick_us / 1e6
                 if t > t_vehicle_last:
                     t_vehicle_last = t
+            if type(msg) is FrameHeader:  # a type the pipeline drops unread (header_only): counted and timed only
+                continue
             try:
                 on_message(t, msg)
                 mt = msg._type
