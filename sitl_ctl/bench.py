@@ -226,7 +226,8 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
     """One whole tick as the live loop runs it, bytes to bytes: parse the period's MAVLink
     (the link's parser, ``link.framing.StreamParser``) -> Pipeline.on_message (records,
     estimator) -> Pipeline.tick (controller, output mode) -> pack the command. Default
-    pipeline config (two-step, angles output, autopilot estimator)."""
+    pipeline config (two-step, angles output, autopilot estimator). The log row is built
+    after the send, as the live loop builds it, and timed apart ("row")."""
     from sitl_ctl.link.connection import mavlink
     from sitl_ctl.link.framing import FrameDecoder, FramePacker, StreamParser
     from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig
@@ -238,7 +239,7 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
     pack = FramePacker().pack  # as the link packs
     perf = time.perf_counter_ns
     samples = []
-    parts: dict[str, list] = {"parse": [], "on_message": [], "tick": [], "encode": []}
+    parts: dict[str, list] = {"parse": [], "on_message": [], "tick": [], "encode": [], "row": []}
     n_msgs = []
     for k, data in enumerate(periods):
         t = k / rate_hz
@@ -255,10 +256,12 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
         for m in res.messages:
             pack(m, tx)
         e = perf()
+        res.row  # the log row: built after the send, as the live loop does
+        f = perf()
         if k >= 50:  # after the JIT warm-up
             samples.append(e - a)
             n_msgs.append(len(msgs))
-            for key, x in zip(parts, (b - a, c - b, d - c, e - d)):
+            for key, x in zip(parts, (b - a, c - b, d - c, e - d, f - e)):
                 parts[key].append(x)
         if len(samples) >= n:
             break
@@ -535,6 +538,7 @@ def format_table(r: dict) -> str:
             "tick")
         pm = t.get("parts_median_us", {})
         row("  parse / on_message / tick / pack", " / ".join(_fmt(pm.get(k)) for k in ("parse", "on_message", "tick", "encode")) + " µs")
+        row("  the log row, built after the send", f"{_fmt(pm.get('row'))} µs")
         row("  pymavlink parse, same bytes, back to back", f"{_fmt(t.get('pymavlink_parse_median_us'))} µs")
     s = r.get("sim", {})
     for mode in ("sampled", "continuous"):

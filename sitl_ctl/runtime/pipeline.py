@@ -289,15 +289,31 @@ def is_command(msg) -> bool:
 # ---------------------------------------------------------------------------------------
 
 
-@dataclass
 class TickResult:
-    messages: list
-    row: dict | None  # None from tick(t, log=False)
-    command: Any  # the MAVLink command message (== messages[0])
-    state: VehicleState
-    ref: ReferenceSample
-    out: ControlOutput
-    horizontal_error_m: float
+    """One tick's messages and what produced them. ``row`` (the log row; None from
+    ``tick(t, log=False)``) is built when first read, from values the tick captured: a live
+    loop sends the command first and builds the row after, off the input-to-command path."""
+
+    __slots__ = ("messages", "command", "state", "ref", "out", "horizontal_error_m", "_row", "_row_of")
+
+    def __init__(self, messages: list, row_of, command, state: VehicleState, ref: ReferenceSample,
+                 out: ControlOutput, horizontal_error_m: float) -> None:
+        self.messages = messages
+        self.command = command  # the MAVLink command message (== messages[0])
+        self.state = state
+        self.ref = ref
+        self.out = out
+        self.horizontal_error_m = horizontal_error_m
+        self._row = None
+        self._row_of = row_of  # (builder, its arguments), or None: no row
+
+    @property
+    def row(self) -> dict | None:
+        if self._row_of is not None:
+            build, args = self._row_of
+            self._row_of = None
+            self._row = build(*args)
+        return self._row
 
 
 class Pipeline:
@@ -640,19 +656,24 @@ class Pipeline:
         self.t_prev_s = t
         rp, sp = ref.p, state.p_ned_m
         err_h = math.hypot(float(rp[0]) - float(sp[0]), float(rp[1]) - float(sp[1]))
-        row = self._row(t, state, ref, out, extra, msg, pwm, saturated) if log else None
-        return TickResult([msg], row, msg, state, ref, out, err_h)
+        # the row's inputs as they are now (the pipeline's own values change with the next
+        # message or tick); theta is the controller's copy of its estimates after this step
+        row_of = ((self._row, (t, state, ref, out, extra, msg, pwm, saturated, self.t_vehicle_s,
+                               self.pilot_throttle_us(), getattr(self.controller, "theta", None)))
+                  if log else None)
+        return TickResult([msg], row_of, msg, state, ref, out, err_h)
 
-    def _row(self, t, state, ref, out, extra, cmd, pwm, saturated) -> dict[str, Any]:
+    def _row(self, t, state, ref, out, extra, cmd, pwm, saturated, t_vehicle_s, pilot_throttle_us,
+             theta) -> dict[str, Any]:
         row: dict[str, Any] = {
             "t_s": t,
-            "t_vehicle_s": self.t_vehicle_s,
+            "t_vehicle_s": t_vehicle_s,
             "p_ned_m": state.p_ned_m, "v_ned_m_s": state.v_ned_m_s, "q": state.q, "omega_rad_s": state.omega_rad_s,
             "euler_rad": q_to_euler(state.q),  # (2.29), a new array
             "p_d": ref.p, "v_d": ref.v, "a_d": ref.a, "yaw_d_rad": ref.yaw_rad,
             "q_d": out.q_d, "mu_d_m_s2": out.mu_d_m_s2, "thrust_n": out.thrust_n, "torque_nm": out.torque_nm,
             "omega_cmd_rad_s": out.omega_cmd_rad_s, "saturated": saturated,
-            "pilot_throttle_us": self.pilot_throttle_us(),
+            "pilot_throttle_us": pilot_throttle_us,
         }
         keys = self._age_keys
         for k, v in state.ages_s.items():
@@ -676,7 +697,6 @@ class Pipeline:
             if name is None:
                 name = keys[k] = k if k.startswith("ctl.") else f"ctl.{k}"
             row[name] = arr
-        theta = getattr(self.controller, "theta", None)
         if theta is not None and np.size(theta):
             row["ctl.theta"] = np.asarray(theta, dtype=float)
         if pwm is not None:
