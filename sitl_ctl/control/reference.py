@@ -283,8 +283,18 @@ def _pp_kernel(t, knots, coeffs):
 
 
 def _sample_from(t_s: float, out: np.ndarray) -> ReferenceSample:
-    return ReferenceSample(t_s, out[0, :3], out[1, :3], out[2, :3], out[3, :3], out[4, :3],
-                           float(out[0, 3]), float(out[1, 3]), float(out[2, 3]))
+    r = out[:, :3]  # P_d and its derivatives: views of its rows
+    yaw, yaw_rate, yaw_acc = out[:3, 3].tolist()
+    return ReferenceSample(t_s, r[0], r[1], r[2], r[3], r[4], yaw, yaw_rate, yaw_acc)
+
+
+@jit
+def shift_table(out, shift):
+    """A table moved in space: P_d += shift[:3], yaw_d += shift[3] (its derivatives unchanged)."""
+    out[0, 0] += shift[0]
+    out[0, 1] += shift[1]
+    out[0, 2] += shift[2]
+    out[0, 3] += shift[3]
 
 
 # ---------------------------------------------------------------------------------------

@@ -243,13 +243,15 @@ class AnchoredReference:
     """
 
     def __init__(self, base, p0_ned_m: np.ndarray, yaw0_rad: float, t0_s: float) -> None:
-        from sitl_ctl.control.reference import TableReference, _sample_from
+        from sitl_ctl.control.reference import TableReference, _sample_from, shift_table
 
         self._sample_from = _sample_from
+        self._shift_table = shift_table
         self.base = base
         s0 = base.sample(0.0)
         self._dp = np.asarray(p0_ned_m, dtype=float) - s0.p
         self._dyaw = float(yaw0_rad) - float(s0.yaw_rad)
+        self._shift = np.array([*self._dp.tolist(), self._dyaw])
         self.t0_s = float(t0_s)
         # a reference sampled from its kernel's table: shifted there, one ReferenceSample a tick
         self._table = base.table if type(base).sample is TableReference.sample else None
@@ -262,8 +264,7 @@ class AnchoredReference:
             return ReferenceSample(t, s.p + self._dp, s.v, s.a, s.j, s.s,
                                    float(s.yaw_rad) + self._dyaw, s.yaw_rate_rad_s, s.yaw_acc_rad_s2)
         d = table(t - self.t0_s)  # a new table per call: shifted in place
-        d[0, :3] += self._dp
-        d[0, 3] += self._dyaw
+        self._shift_table(d, self._shift)
         return self._sample_from(t, d)
 
 
@@ -605,14 +606,15 @@ class Pipeline:
                     self.driven_channels if self.mode is not OutputMode.MOTORS or self.motors else ())
             else:
                 self.reference = AnchoredReference(self.base_reference, state.p_ned_m, yaw_of(state.q), t)
-        ref = (self.reference.advance(t, self.rc, state.q, self.t_vehicle_s)
-               if getattr(self.reference, "stateful", False) else self.reference.sample(t))
+            self._ref_stateful = getattr(self.reference, "stateful", False)
+        ref = (self.reference.advance(t, self.rc, state.q, self.t_vehicle_s) if self._ref_stateful
+               else self.reference.sample(t))
         if first:
             self.controller.reset(state, ref)
         dt = self.period_s if first else min(max(t - self.t_prev_s, 0.0), 5.0 * self.period_s)
         alt = self.altitude
         if alt is None:
-            thrust_n, p_set = self._thrust_n()
+            thrust_n, p_set = self._thrust_n() if self.mixer is not None else (self._weight_n, math.nan)
         else:
             thrust_n = self._altitude_given(state, ref, dt, first)
         out = self.controller.step(t, state, ref, dt, thrust_n)
@@ -654,8 +656,8 @@ class Pipeline:
             extra.update(alt_extra)
         self.ticks += 1
         self.t_prev_s = t
-        rp, sp = ref.p, state.p_ned_m
-        err_h = math.hypot(float(rp[0]) - float(sp[0]), float(rp[1]) - float(sp[1]))
+        (x_d, y_d, _), (x, y, _) = ref.p.tolist(), state.p_ned_m.tolist()
+        err_h = math.hypot(x_d - x, y_d - y)
         # the row's inputs as they are now (the pipeline's own values change with the next
         # message or tick); theta is the controller's copy of its estimates after this step
         row_of = ((self._row, (t, state, ref, out, extra, msg, pwm, saturated, self.t_vehicle_s,
