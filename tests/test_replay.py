@@ -123,6 +123,28 @@ def test_header_only_types_keep_their_place_and_header(tmp_path, engine):
         TlogReader(path, header_only=["NOT_A_MESSAGE"])
 
 
+
+def test_header_runs_hold_the_header_only_frames_in_order(tmp_path, engine):
+    """header_runs=True: the same walk, with each run of consecutive header-only frames as
+    one HeaderRun of their stamps, source systems and ids (MAVLink 1 frames among them)."""
+    from sitl_ctl.replay.tlog import FrameHeader, HeaderRun
+
+    path = tmp_path / "r.tlog"
+    _write_log(path, rows=40, v1_every=3)
+    kw = dict(types=["ATTITUDE"], header_only=["RC_CHANNELS", "HIGHRES_IMU"])
+    frames = list(TlogReader(path, **kw))
+    flat, runs = [], 0
+    for t, m in TlogReader(path, header_runs=True, **kw):
+        if type(m) is HeaderRun:
+            runs += 1
+            assert t == m.t_s[-1] and len(m) == len(m.src_systems) == len(m.msg_ids) > 0
+            flat += [("h", ts, s, i) for ts, s, i in zip(m.t_s, m.src_systems, m.msg_ids)]
+        else:
+            flat.append(("m", t, m.get_srcSystem(), m.get_msgId()))
+    want = [("h" if type(m) is FrameHeader else "m", t, m.get_srcSystem(), m.get_msgId()) for t, m in frames]
+    assert flat == want and runs >= 40 and sum(k == "h" for k, *_ in want) >= 80
+    assert {s for k, _, s, _ in want if k == "h"} >= {1}
+
 def test_replay_reads_the_imu_messages_the_pipeline_drops_as_headers_only(tmp_path, monkeypatch):
     """The ArduCopter SITL log's first seconds: RAW_IMU and SCALED_IMU2 are dropped by the
     autopilot estimator's pipeline (it reads SCALED_IMU); read as headers only, the replay

@@ -45,7 +45,7 @@ import numpy as np
 from sitl_ctl.control.registry import DEFAULT_CONTROLLER
 from sitl_ctl.link.framing import FramePacker
 from sitl_ctl.replay.accuracy import JUDGED_TYPES, AttitudeJudge
-from sitl_ctl.replay.tlog import FrameHeader, TlogReader, TlogStats, TlogWriter, pymavlink_parse_rate
+from sitl_ctl.replay.tlog import HeaderRun, TlogReader, TlogStats, TlogWriter, pymavlink_parse_rate
 from sitl_ctl.runtime.outputs import OutputMode
 
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
@@ -385,7 +385,7 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
     # same): its header is read, its payload not decoded -- unless something else reads it.
     header_only = pipeline.dropped_types() - set(COMMAND_TYPES) - read_by_replay
     reader = TlogReader(data, types=sorted(types), gap_s=gap_s, clock_jump_s=clock_jump_s,
-                        header_only=sorted(header_only))
+                        header_only=sorted(header_only), header_runs=True)
 
     from sitl_ctl.link.connection import mavlink
 
@@ -488,35 +488,54 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
     skipped = 0
     n_bytes = max(len(data), 1)
     t_report = time.perf_counter()
+    n_report = 1024
+
+    def ticks_due(t: float) -> None:
+        """Rate mode, a vehicle message at t (> next_tick_s): the ticks due before it run
+        first -- a tick at T sees every message stamped at or before T, none after (as a
+        live loop ticking at T would) -- except in a silence of the vehicle."""
+        nonlocal k_tick, next_tick_us, next_tick_s, skipped
+        while t > next_tick_s:
+            if next_tick_s > t_vehicle_last + gap_s:  # a silence: no data to tick on
+                k_new = max(k_tick + 1, -(-(int(round(t * 1e6)) - t0_tick_us) // period_us))
+                while (t0_tick_us + (k_new - 1) * period_us) / 1e6 >= t and k_new - 1 > k_tick:
+                    k_new -= 1  # the first tick at or after t (float-exact)
+                skipped += k_new - k_tick
+                k_tick = k_new
+            else:
+                do_tick(next_tick_s)
+                k_tick += 1
+            next_tick_us = t0_tick_us + k_tick * period_us
+            next_tick_s = next_tick_us / 1e6
+
     for t, msg in reader:
-        n_msgs += 1
-        if progress is not None and not n_msgs & 1023:
+        if type(msg) is HeaderRun:  # types the pipeline drops unread (header_only): counted and timed only
+            n_msgs += len(msg)
+            for t_h, sysid in zip(msg.t_s, msg.src_systems):
+                if sysid == target:
+                    n_vehicle += 1
+                    if t_h > next_tick_s:  # (rate mode only: it is inf otherwise)
+                        ticks_due(t_h)
+                    if rate_mode and t_h > t_vehicle_last:
+                        t_vehicle_last = t_h
+        else:
+            n_msgs += 1
+        if progress is not None and n_msgs >= n_report:
+            n_report = n_msgs + 1024
             now = time.perf_counter()
             if now - t_report >= progress_every_s:
                 t_report = now
                 progress({"fraction": reader.position / n_bytes, "messages": n_msgs,
                           "ticks": produced + tick_errors, "wall_s": now - wall0})
+        if type(msg) is HeaderRun:
+            continue
         if msg._header.srcSystem == target:
             n_vehicle += 1
             if rate_mode:
-                # Ticks due before this message run first: a tick at T sees every message
-                # stamped at or before T, none after (as a live loop ticking at T would).
-                while t > next_tick_s:
-                    if next_tick_s > t_vehicle_last + gap_s:  # a silence: no data to tick on
-                        k_new = max(k_tick + 1, -(-(int(round(t * 1e6)) - t0_tick_us) // period_us))
-                        while (t0_tick_us + (k_new - 1) * period_us) / 1e6 >= t and k_new - 1 > k_tick:
-                            k_new -= 1  # the first tick at or after t (float-exact)
-                        skipped += k_new - k_tick
-                        k_tick = k_new
-                    else:
-                        do_tick(next_tick_s)
-                        k_tick += 1
-                    next_tick_us = t0_tick_us + k_tick * period_us
-                    next_tick_s = next_tick_us / 1e6
+                if t > next_tick_s:
+                    ticks_due(t)
                 if t > t_vehicle_last:
                     t_vehicle_last = t
-            if type(msg) is FrameHeader:  # a type the pipeline drops unread (header_only): counted and timed only
-                continue
             try:
                 on_message(t, msg)
                 mt = msg._type

@@ -153,18 +153,59 @@ class FrameHeader:
         return f"FrameHeader({self._type}, sys={self.srcSystem}, comp={self.srcComponent})"
 
 
+class HeaderRun:
+    """Consecutive header-only frames (``TlogReader(header_runs=True)``), in file order: for
+    each, its stamp (s), source system and message id -- what a consumer that only counts
+    and times them reads, without an object and a step of the iteration per frame."""
+
+    __slots__ = ("t_s", "src_systems", "msg_ids")
+
+    def __init__(self, t_s: list[float], src_systems: list[int], msg_ids: list[int]) -> None:
+        self.t_s = t_s
+        self.src_systems = src_systems
+        self.msg_ids = msg_ids
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def __repr__(self) -> str:
+        return f"HeaderRun({len(self.t_s)} frames)"
+
+
+def _header_runs(it: Iterator[tuple[float, object]]) -> Iterator[tuple[float, object]]:
+    """``FrameHeader``s of a walk gathered into ``HeaderRun``s (the Python walk's way; the
+    compiled walk builds them from its arrays)."""
+    ts: list[float] = []
+    sy: list[int] = []
+    ids: list[int] = []
+    for t, m in it:
+        if type(m) is FrameHeader:
+            ts.append(t)
+            sy.append(m.srcSystem)
+            ids.append(m.msgId)
+            continue
+        if ts:
+            yield ts[-1], HeaderRun(ts, sy, ids)
+            ts, sy, ids = [], [], []
+        yield t, m
+    if ts:
+        yield ts[-1], HeaderRun(ts, sy, ids)
+
+
 class TlogReader:
     """Iterate a tlog as ``(t_s, msg)`` in file (recorded) order; damage goes to ``stats``.
 
     ``types``: message names to decode (others are CRC-checked, counted and skipped, which
     is what makes a selective replay fast); None decodes every known message.
     ``header_only``: message names yielded as a ``FrameHeader`` (type and header, no
-    payload decoded) in their place in the stream, whether or not ``types`` names them.
+    payload decoded) in their place in the stream, whether or not ``types`` names them;
+    with ``header_runs``, each run of consecutive ones as one ``(t_last, HeaderRun)``.
     """
 
     def __init__(self, path: str | Path | bytes, *, dialect=None, types: Iterable[str] | None = None,
                  gap_s: float = 0.5, clock_jump_s: float = 60.0, back_tolerance_s: float = 0.1,
-                 engine: str = "auto", header_only: Iterable[str] = ()) -> None:
+                 engine: str = "auto", header_only: Iterable[str] = (), header_runs: bool = False) -> None:
+        self.header_runs = bool(header_runs)
         if isinstance(path, (bytes, bytearray, memoryview)):
             self.buf = bytes(path)
             self.path = None
@@ -263,7 +304,9 @@ class TlogReader:
             j += 1
 
     def __iter__(self) -> Iterator[tuple[float, object]]:
-        return self._iter_jit() if self.engine == "jit" else self._iter_python()
+        if self.engine == "jit":
+            return self._iter_jit()
+        return _header_runs(self._iter_python()) if self.header_runs else self._iter_python()
 
     def _tables(self):
         extra = crc_extra_table(self._dec.crc_extra)
@@ -287,11 +330,16 @@ class TlogReader:
         dec = self._dec.decode
         header_of, bare = self._header_of, self._bare
         raw_buf = self.buf
+        runs = self.header_runs and bool(bare)
+        bare_tab = np.zeros(extra.shape[0], dtype=bool)
+        bare_tab[list(bare)] = True
         try:
             while state[_S_DONE] == 0:
                 k = _k_scan(buf, extra, want, counts, state, prm, *o)
                 self.position = int(state[_S_I])
-                if k:
+                if k and runs:
+                    yield from self._with_runs(k, o, bare_tab, buf)
+                elif k:
                     starts, ends, hdrs, plens, sigs, ts, ids = (a[:k].tolist() for a in o)
                     for j in range(k):
                         mid = ids[j]
@@ -319,6 +367,24 @@ class TlogReader:
             names = self._names
             for mid in np.flatnonzero(counts).tolist():
                 st_.by_type[names[mid]] = st_.by_type.get(names[mid], 0) + int(counts[mid])
+
+    def _with_runs(self, k: int, o: list, bare_tab: np.ndarray, buf: np.ndarray):
+        """One scan's k frames: the decoded ones, and the header-only ones between them as
+        HeaderRuns (stamps, source systems and ids taken from the scan's arrays at once)."""
+        starts_a, hdrs_a, ids_a = o[0][:k], o[2][:k], o[6][:k]
+        decoded = np.flatnonzero(~bare_tab[ids_a]).tolist()
+        # the float ts[j] / 1e6 gives, per frame (stamps < 2**53 us)
+        t_s, src = (o[5][:k] / 1e6).tolist(), buf[starts_a + np.where(hdrs_a == HEADER_V2, 5, 3)].tolist()
+        starts, ends, hdrs, plens, sigs, ids = (a[:k].tolist() for a in (o[0], o[1], o[2], o[3], o[4], o[6]))
+        dec, raw_buf = self._dec.decode, self.buf
+        prev = 0
+        for j in decoded:
+            if j > prev:
+                yield t_s[j - 1], HeaderRun(t_s[prev:j], src[prev:j], ids[prev:j])
+            yield t_s[j], dec(raw_buf, starts[j], ends[j], hdrs[j], plens[j], sigs[j], ids[j])
+            prev = j + 1
+        if prev < k:
+            yield t_s[k - 1], HeaderRun(t_s[prev:k], src[prev:k], ids[prev:k])
 
     def _iter_python(self) -> Iterator[tuple[float, object]]:
         """The reference walk, in plain Python (also the path when numba is off)."""

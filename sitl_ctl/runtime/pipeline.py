@@ -715,8 +715,10 @@ def _all_finite(*arrays) -> bool:
     """np.all(np.isfinite(a)) for each small vector, in scalar code. A sum of finite floats
     is finite unless it overflows, and one NaN or infinity makes it NaN or infinite: a
     finite sum answers True at once; otherwise each value is looked at."""
-    vals = [v for a in arrays
-            for v in (a.ravel().tolist() if isinstance(a, np.ndarray) else np.asarray(a, dtype=float).ravel().tolist())]
+    vals = []
+    for a in arrays:
+        vals += (a.tolist() if type(a) is np.ndarray and a.ndim == 1 else
+                 np.asarray(a, dtype=float).ravel().tolist())
     if math.isfinite(sum(vals)):
         return True
     isfinite = math.isfinite
