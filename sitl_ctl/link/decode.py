@@ -172,7 +172,8 @@ class Decoder:
             return None
         if max(abs(w0), abs(w1), abs(w2)) > _MAX_GYRO_RAD_S:
             return None
-        return AttitudeSample(self._t_ms(m), np.array(q) / n, np.array(w))
+        # Q / |Q| divided as floats: the bits np.array(q) / n has, without the array operation
+        return AttitudeSample(self._t_ms(m), np.array((q0 / n, q1 / n, q2 / n, q3 / n)), np.array(w))
 
     def _attitude(self, m, _t):
         e = (float(m.roll), float(m.pitch), float(m.yaw))

@@ -420,6 +420,7 @@ class Pipeline:
                               target_system=self.config.target_system if target_system is None else int(target_system),
                               target_component=(self.config.target_component if target_component is None
                                                 else int(target_component)))
+        self._target_system = self.config.target_system  # (on_message's filter, read per message)
         self.angles = AnglesSettings.from_params(vp) if self.mode is OutputMode.ANGLES else None
         self._angles_encoder = (out_mod.encode.AnglesEncoder(self.angles.stick_map) if self.angles is not None
                                 else None)
@@ -477,7 +478,7 @@ class Pipeline:
 
     def on_message(self, t_rx_s: float, msg) -> None:
         """Feed one received message (t_rx_s unused by the math: see the module docstring)."""
-        if msg.get_srcSystem() != self.config.target_system:
+        if msg._header.srcSystem != self._target_system:
             return
         mtype = msg.get_type()
         if mtype not in CONSUMED_TYPES:  # = decode_message(msg, self.decoder), inlined
