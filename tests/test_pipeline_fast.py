@@ -374,3 +374,29 @@ def test_sensor_timing_is_settled_once_for_the_vehicles_autopilot():
         late.resolve_sensor_timing("ardupilot")
     with pytest.raises(ValueError, match="sensor_timing"):
         PipelineConfig(sensor_timing="gps-late")
+
+
+@pytest.mark.parametrize("kind,kw", [("hover", {}), ("circle", {}), ("figure8", {}), ("step", {})])
+def test_anchored_reference_is_the_shifted_base_sample(kind, kw):
+    """P_d(t) = P_engage + P_ref(t - t0) - P_ref(0), psi likewise, derivatives unchanged:
+    the anchored sample (one compiled shift; a steady table computed once and copied)
+    equals that definition bit for bit, and no sample shares storage with another."""
+    from sitl_ctl.control.reference import make_reference
+    from sitl_ctl.runtime.pipeline import AnchoredReference
+
+    base = make_reference(kind, **kw)
+    p0, yaw0, t0 = np.array([3.25, -1.5, -7.75]), 0.7, 1_700_000_000.125
+    anch = AnchoredReference(base, p0, yaw0, t0)
+    s0 = base.sample(0.0)
+    seen = []
+    for t in t0 + np.array([0.0, 0.01, 0.5, 1.0, 3.37, 9.99]):
+        got, b = anch.sample(t), base.sample(float(t) - t0)
+        want_p = b.p + (p0 - s0.p)
+        assert got.t_s == float(t)
+        assert np.array_equal(got.p, want_p) and got.yaw_rad == float(b.yaw_rad) + (yaw0 - float(s0.yaw_rad))
+        for name in ("v", "a", "j", "s", "yaw_rate_rad_s", "yaw_acc_rad_s2"):
+            assert np.array_equal(getattr(got, name), getattr(b, name)), name
+        seen.append(got)
+    assert getattr(base, "steady", False) == (kind == "hover")
+    seen[0].p[0] += 1.0  # a consumer writing into one sample changes no other
+    assert anch.sample(t0).p[0] == p0[0] and anch.sample(t0 + 0.01).p[0] == seen[1].p[0]

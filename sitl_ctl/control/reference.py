@@ -339,7 +339,10 @@ class TableReference:
     """A reference whose kernel returns its table: row k = d^k/dt^k of (P_d, psi_d), k = 0..4.
 
     ``table(t)`` is that (5, 4) array, a new one per call; ``sample(t)`` the ReferenceSample
-    of it (the position part a view of the table)."""
+    of it (the position part a view of the table). ``steady``: the table is the same at
+    every t (a holder may compute it once and copy it)."""
+
+    steady = False
 
     def table(self, t_s: float) -> np.ndarray:
         raise NotImplementedError
@@ -352,6 +355,7 @@ class Hover(TableReference):
     """Hold ``p_ned_m`` at heading ``yaw_rad``; every derivative is zero."""
 
     kind = "hover"
+    steady = True
 
     def __init__(self, p_ned_m: Sequence[float] = (0.0, 0.0, -1.0), yaw_rad: float = 0.0):
         self.p_ned_m = _vec("p_ned_m", p_ned_m, 3)

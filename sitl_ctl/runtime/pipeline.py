@@ -255,6 +255,11 @@ class AnchoredReference:
         self.t0_s = float(t0_s)
         # a reference sampled from its kernel's table: shifted there, one ReferenceSample a tick
         self._table = base.table if type(base).sample is TableReference.sample else None
+        # a steady table (hover) is computed and shifted once; each tick gets a fresh copy
+        self._steady = None
+        if self._table is not None and base.steady:
+            self._steady = self._table(0.0)
+            shift_table(self._steady, self._shift)
 
     def sample(self, t_s: float) -> ReferenceSample:
         t = float(t_s)
@@ -263,6 +268,8 @@ class AnchoredReference:
             s = self.base.sample(t - self.t0_s)
             return ReferenceSample(t, s.p + self._dp, s.v, s.a, s.j, s.s,
                                    float(s.yaw_rad) + self._dyaw, s.yaw_rate_rad_s, s.yaw_acc_rad_s2)
+        if self._steady is not None:
+            return self._sample_from(t, self._steady.copy())
         d = table(t - self.t0_s)  # a new table per call: shifted in place
         self._shift_table(d, self._shift)
         return self._sample_from(t, d)
