@@ -26,11 +26,11 @@ Standard keys (all optional except ``t_s``; units and frames in the names):
 Rows are appended as dicts; a key absent on some ticks is NaN there, so a crash mid-run
 still leaves rectangular arrays (``save`` is safe to call at any time).
 
-A long-running writer (a flight) also calls ``checkpoint`` about once a second: the rows since
+A long-running writer (a flight) also calls ``checkpoint`` every quarter second: the rows since
 the last one are appended to ``<log>.partial`` as one raw float64 block behind a small JSON
 header (no compression, no rewrite of what is already there, so its cost does not grow with
 the flight). If the process dies before the final ``save`` (SIGKILL, power), ``load`` reads
-the partial file instead: at most the last second is lost.
+the partial file instead: at most the last quarter second is lost.
 
 The checkpointed rows then leave memory, so a flight's memory stays flat however long it
 flies: the partial file is the store of every row but the last second's. ``arrays`` and

@@ -74,6 +74,7 @@ __all__ = ["Session", "SessionOptions", "SessionResult", "Phase", "EndReason", "
 
 # What a session writes into its log directory; a directory holding any of them is a flight.
 LOG_FILES = ("flight.tlog", "controller.npz", "controller.npz.partial", "session.json")
+CHECKPOINT_S = 0.25  # rows of the run log held in memory between two writes to its partial file
 
 
 def claim_log_dir(path: Path, overwrite: bool = False) -> Path:
@@ -595,7 +596,10 @@ class Session:
             except (NotImplementedError, RuntimeError, ValueError):
                 pass
         claim_log_dir(self.log_dir, self.opts.overwrite)
-        self._checkpoint_every = max(1, int(round(self.cfg.rate_hz)))
+        # The run log goes to its partial file in blocks of a quarter second of rows: writing
+        # a block takes the loop's time between two ticks, so a block must fit inside one
+        # control period at the highest rate (400 Hz), which a second's block does not.
+        self._checkpoint_every = max(1, int(round(self.cfg.rate_hz * CHECKPOINT_S)))
         # Written now so that a session killed outright still leaves its configuration.
         self.log.meta.update({"kind": "fly", "pipeline": self.cfg.to_dict(), "tlog": str(self.tlog_path)})
         self._write_summary(None, "running (a session that did not finish: killed, or the machine stopped)", {})
@@ -854,7 +858,7 @@ class Session:
             row["loop.tick_wall_s"] = t_tick
             self.log.append(row)
             if self.ticks % self._checkpoint_every == 0:
-                self.log.checkpoint(self.runlog_path)  # a killed session loses at most ~1 s of rows
+                self.log.checkpoint(self.runlog_path)  # a killed session loses at most CHECKPOINT_S of rows
             elapsed = row["t_s"] - pipe.t_engage_s
             trip = checks.result(res.horizontal_error_m,
                                  res.state.ages_s.get("gps", 0.0) if self.cfg.estimator == "ecf" else 0.0, res.state.q)
