@@ -338,20 +338,23 @@ def bench_replay(minutes: float, workdir: Path) -> dict[str, Any]:
             "pipeline_share_of_wall": (1.0 - reader_wall / res["wall_s"]) if res["wall_s"] > 0 else None}
 
 
-def bench_replay_sitl() -> dict[str, Any]:
+def bench_replay_sitl(repeats: int = 5) -> dict[str, Any]:
     """``replay_file`` of the ArduCopter SITL flight (a real autopilot's tlog) at 100 Hz
-    ticks, after a first replay that loads the compiled kernels."""
+    ticks, after a first replay that loads the compiled kernels: the median of ``repeats``."""
     from sitl_ctl.replay.engine import replay_file
 
     if not SITL_LOG.exists():
         raise FileNotFoundError(f"{SITL_LOG} (test data of a source checkout)")
     replay_file(SITL_LOG, ticks="rate", rate_hz=100.0)
-    t0 = time.perf_counter()
-    res = replay_file(SITL_LOG, ticks="rate", rate_hz=100.0)
-    wall = time.perf_counter() - t0
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = replay_file(SITL_LOG, ticks="rate", rate_hz=100.0)
+        walls.append(time.perf_counter() - t0)
+    wall = float(np.median(walls))
     return {"log": SITL_LOG.name, "log_duration_s": res["log_duration_s"], "messages": res["messages"],
-            "ticks": res["ticks"], "wall_s": wall, "realtime_factor": res["log_duration_s"] / wall,
-            "per_tick_us": 1e6 * wall / max(res["ticks"], 1)}
+            "ticks": res["ticks"], "wall_s": wall, "wall_all_s": sorted(walls), "repeats": repeats,
+            "realtime_factor": res["log_duration_s"] / wall, "per_tick_us": 1e6 * wall / max(res["ticks"], 1)}
 
 
 def bench_startup(workdir: Path, repeats: int = 3) -> dict[str, Any]:
@@ -566,7 +569,7 @@ def format_table(r: dict) -> str:
     if na(rs) or not rs:
         row("replay of the ArduCopter SITL tlog, 100 Hz", "—", "replay_sitl", "  " + (na(rs) or "not run"))
     else:
-        row(f"replay of the ArduCopter SITL tlog ({rs['log_duration_s']:.0f} s), 100 Hz",
+        row(f"replay of the ArduCopter SITL tlog ({rs['log_duration_s']:.0f} s), 100 Hz (median of {rs.get('repeats', 1)})",
             f"{_fmt(rs.get('realtime_factor'))} × real time", "replay_sitl")
         row("  per tick, messages included", f"{_fmt(rs.get('per_tick_us'))} µs")
     su = r.get("startup", {})
