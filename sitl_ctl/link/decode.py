@@ -75,6 +75,10 @@ _RC_RAW = operator.attrgetter(*(f"chan{i}_raw" for i in range(1, 19)))  # RC_CHA
 
 
 def _finite(*vals) -> bool:
+    """Every value finite. A sum of finite numbers is finite unless it overflows, and one
+    NaN or infinity makes it NaN or infinite: a finite sum answers at once."""
+    if math.isfinite(sum(vals)):
+        return True
     for v in vals:
         if not math.isfinite(v):
             return False
