@@ -74,8 +74,8 @@ _NO_STAMP_AFTER_S = 1.0
 _RC_RAW = operator.attrgetter(*(f"chan{i}_raw" for i in range(1, 19)))  # RC_CHANNELS' 18 fields
 
 
-def _finite(*vals) -> bool:
-    """Every value finite. A sum of finite numbers is finite unless it overflows, and one
+def finite_values(*vals) -> bool:
+    """Every value (a number) finite. A sum of finite numbers is finite unless it overflows, and one
     NaN or infinity makes it NaN or infinite: a finite sum answers at once."""
     if math.isfinite(sum(vals)):
         return True
@@ -169,7 +169,7 @@ class Decoder:
     def _attitude_quaternion(self, m, _t):
         q0, q1, q2, q3 = q = (float(m.q1), float(m.q2), float(m.q3), float(m.q4))
         w0, w1, w2 = w = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
-        if not _finite(*q, *w):
+        if not finite_values(*q, *w):
             return None
         n = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         if abs(n - 1.0) > 0.1:
@@ -182,7 +182,7 @@ class Decoder:
     def _attitude(self, m, _t):
         e = (float(m.roll), float(m.pitch), float(m.yaw))
         w = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
-        if not _finite(*e, *w) or max(abs(c) for c in e) > 2.0 * math.pi or max(abs(c) for c in w) > _MAX_GYRO_RAD_S:
+        if not finite_values(*e, *w) or max(abs(c) for c in e) > 2.0 * math.pi or max(abs(c) for c in w) > _MAX_GYRO_RAD_S:
             return None
         return AttitudeSample(self._t_ms(m), euler_to_q(e[0], e[1], e[2]), np.array(w))  # (2.28)
 
@@ -208,7 +208,7 @@ class Decoder:
     def _imu_pair(self, key, t, acc, gyro, mag, mag_new: bool | None = None):
         """``mag_new``: the message says whether its compass reading is new (HIGHRES_IMU's
         fields_updated); None: judged by ``_mag_reading``."""
-        if t is None or not _finite(*acc, *gyro, *mag):
+        if t is None or not finite_values(*acc, *gyro, *mag):
             return None
         if (max(abs(acc[0]), abs(acc[1]), abs(acc[2])) > _MAX_ACCEL_M_S2
                 or max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > _MAX_GYRO_RAD_S):
@@ -242,7 +242,7 @@ class Decoder:
         acc = (float(m.xacc), float(m.yacc), float(m.zacc))
         gyro = (float(m.xgyro), float(m.ygyro), float(m.zgyro))
         mag = (float(m.xmag), float(m.ymag), float(m.zmag))
-        if not _finite(*mag):
+        if not finite_values(*mag):
             mag = (0.0, 0.0, 0.0)  # PX4 sends NaN for a missing magnetometer: keep the IMU
         # PX4 (mavlink HIGHRES_IMU stream) sets bits 0-5 on every message and bits 6-8 when
         # vehicle_magnetometer published a new reading since the last message; otherwise the
@@ -294,7 +294,7 @@ class Decoder:
     def _local_position_ned(self, m, _t):
         p = (float(m.x), float(m.y), float(m.z))
         v = (float(m.vx), float(m.vy), float(m.vz))
-        if (not _finite(*p, *v) or max(abs(p[0]), abs(p[1]), abs(p[2])) > 1.0e6
+        if (not finite_values(*p, *v) or max(abs(p[0]), abs(p[1]), abs(p[2])) > 1.0e6
                 or max(abs(v[0]), abs(v[1]), abs(v[2])) > _MAX_SPEED_M_S):
             return None
         return LocalPositionSample(self._t_ms(m), np.array(p), np.array(v))

@@ -37,6 +37,7 @@ import numpy as np
 
 from sitl_ctl.control.registry import TrajectoryKind, trajectory_kind
 from sitl_ctl.frames import q_to_euler
+from sitl_ctl.link.decode import finite_values
 from sitl_ctl.link.encode import CommandError
 from sitl_ctl.records import (AttitudeSample, ControlOutput, GpsSample, ImuSample, LocalPositionSample,
                               MagSample, RcSample, ReferenceSample, VehicleState)
@@ -720,17 +721,13 @@ _F64 = np.dtype(np.float64)
 
 
 def _all_finite(*arrays) -> bool:
-    """np.all(np.isfinite(a)) for each small vector, in scalar code. A sum of finite floats
-    is finite unless it overflows, and one NaN or infinity makes it NaN or infinite: a
-    finite sum answers True at once; otherwise each value is looked at."""
+    """np.all(np.isfinite(a)) for each small vector, in scalar code (``finite_values`` on
+    their values)."""
     vals = []
     for a in arrays:
         vals += (a.tolist() if type(a) is np.ndarray and a.ndim == 1 else
                  np.asarray(a, dtype=float).ravel().tolist())
-    if math.isfinite(sum(vals)):
-        return True
-    isfinite = math.isfinite
-    return all(isfinite(v) for v in vals)
+    return finite_values(*vals)
 
 
 def _ignore(_r) -> None:
