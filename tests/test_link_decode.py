@@ -33,6 +33,29 @@ def test_scaled_imu_units_and_axes():
     assert d.counts["SCALED_IMU"] == 1
 
 
+def test_a_decoder_that_wants_no_compass_gives_the_same_imu_samples_only():
+    """want_mag False (the autopilot estimator's pipeline): each IMU message gives its
+    ImuSample, the same as with the compass wanted, and no MagSample; the counts agree."""
+    from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig
+
+    msgs = [wire(mavlink.MAVLink_scaled_imu_message(1000 + 10 * k, 10 * k, -20, -1000, 1000, -500, 250,
+                                                    200 + (k // 3), -30, 400, 0)) for k in range(12)]
+    msgs.append(wire(mavlink.MAVLink_highres_imu_message(2_000_000, 0.1, 0.2, -9.8, 0.01, 0.02, 0.03,
+                                                         math.nan, 0.1, 0.2, 1000.0, 0.0, 0.0, 20.0, 0x3F)))
+    both, imu_only = Decoder(), Decoder()
+    imu_only.want_mag = False
+    a = [r for m in msgs for r in both.decode(m)]
+    b = [r for m in msgs for r in imu_only.decode(m)]
+    assert any(isinstance(r, MagSample) for r in a) and not any(isinstance(r, MagSample) for r in b)
+    imu_a = [r for r in a if isinstance(r, ImuSample)]
+    assert len(imu_a) == len(b) == 13 and all(
+        x.t_s == y.t_s and np.array_equal(x.gyro_rad_s, y.gyro_rad_s) and np.array_equal(x.accel_m_s2, y.accel_m_s2)
+        for x, y in zip(imu_a, b))
+    assert both.counts == imu_only.counts and both.bad == imu_only.bad
+    assert Pipeline(PipelineConfig()).decoder.want_mag is False
+    assert Pipeline(PipelineConfig(estimator="ecf")).decoder.want_mag is True
+
+
 def test_raw_imu_is_decoded_in_ardupilots_units_with_its_microsecond_clock():
     d = Decoder()
     imu, _mag = d.decode(wire(mavlink.MAVLink_raw_imu_message(2_500_000, 0, 0, -1000, 0, 0, 100, 1, 2, 3)))

@@ -104,6 +104,9 @@ class Decoder:
         self.gps_delay_s = float(gps_delay_s)
         # GPS_RAW_INT's ground speed and course as v = (vel cos cog, vel sin cog, 0): see _gps_raw_int
         self.gps_raw_velocity = gps_raw_velocity
+        # False: the consumer reads no compass (the autopilot's own estimate): an IMU message
+        # gives its ImuSample only (still rejected whole if any of its fields is not finite)
+        self.want_mag = True
         self.counts: Counter = Counter()
         self.bad: Counter = Counter()
         self.ignored: Counter = Counter()
@@ -214,7 +217,7 @@ class Decoder:
                 or max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > _MAX_GYRO_RAD_S):
             return None
         out = [ImuSample(t, np.array(gyro), np.array(acc))]
-        if mag_new is False:
+        if mag_new is False or not self.want_mag:
             return out
         if mag[0] != 0.0 or mag[1] != 0.0 or mag[2] != 0.0:  # all-zero field = no compass
             t_mag = t - self.mag_delay_s if mag_new else self._mag_reading(key, t, mag)

@@ -400,6 +400,7 @@ class Pipeline:
         h[LocalPositionSample] = est.on_local_position if self._local_position_is_input else _ignore
         self._handlers = h
         self._bound_estimator = est
+        self.decoder.want_mag = type(est).on_mag is not AutopilotEstimator.on_mag  # its on_mag ignores them
         self._weight_n = self.vehicle.mass_kg * self.vehicle.g_m_s2
 
     def _on_rc(self, r: RcSample) -> None:
