@@ -53,6 +53,9 @@ from typing import Any, Iterable, Iterator, Mapping
 import numpy as np
 
 
+_F64 = np.dtype(np.float64)
+
+
 class RunLog:
     def __init__(self, meta: Mapping[str, Any] | None = None) -> None:
         self.meta: dict[str, Any] = dict(meta or {})
@@ -71,20 +74,30 @@ class RunLog:
         """Add one tick. Values are scalars or arrays of a fixed shape per key."""
         if self._saved is not None:
             raise RuntimeError(f"run log already saved to {self._saved} after checkpoints: it takes no more rows")
+        cols, shapes = self._cols, self._shapes
         for key, value in row.items():
+            col = cols.get(key)
+            if col is not None:  # the common cases first: a float, a float64 array of the key's shape
+                t = type(value)
+                if t is float and shapes[key] == ():
+                    col.append(value)
+                    continue
+                if t is np.ndarray and value.dtype == _F64 and value.shape == shapes[key] and value.ndim:
+                    col.append(value.copy())
+                    continue
             arr = np.asarray(value, dtype=float)
-            col = self._cols.get(key)
             if col is None:
-                self._shapes[key] = arr.shape
-                col = self._cols[key] = [np.full(arr.shape, np.nan)] * (self._n - self._checkpointed)
-            elif arr.shape != self._shapes[key]:
-                raise ValueError(f"run log key {key!r}: shape {arr.shape} != {self._shapes[key]}")
+                shapes[key] = arr.shape
+                col = cols[key] = [np.full(arr.shape, np.nan)] * (self._n - self._checkpointed)
+            elif arr.shape != shapes[key]:
+                raise ValueError(f"run log key {key!r}: shape {arr.shape} != {shapes[key]}")
             col.append(arr.copy() if arr.ndim else float(arr))
         self._n += 1
-        held = self._n - self._checkpointed  # rows in memory
-        for key, col in self._cols.items():
-            if len(col) < held:
-                col.append(np.full(self._shapes[key], np.nan) if self._shapes[key] else np.nan)
+        if len(row) < len(cols):  # a key this row lacks: NaN in its column
+            held = self._n - self._checkpointed  # rows in memory
+            for key, col in cols.items():
+                if len(col) < held:
+                    col.append(np.full(shapes[key], np.nan) if shapes[key] else np.nan)
 
     def arrays(self, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
         """Every column (or only ``keys``, those the log has), one row per tick."""

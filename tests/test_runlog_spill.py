@@ -142,3 +142,27 @@ def test_a_failed_checkpoint_keeps_its_rows(tmp_path):
     plain = RunLog()
     _fill(plain, 120, seed=2)
     _same(log.arrays(), plain.arrays())
+
+
+def test_append_takes_every_kind_of_value_and_fills_the_missing_with_nan():
+    """Floats, float64 arrays (copied: a later write into the row's array changes nothing),
+    ints, bools, numpy scalars and lists; a key missing from a row is NaN there, a key that
+    first appears late is NaN before; a shape change is refused."""
+    log = RunLog({})
+    a = np.array([1.0, 2.0])
+    log.append({"x": 1.5, "v": a, "i": 3, "b": True, "s": np.float64(2.5), "l": [1, 2]})
+    a[0] = 99.0
+    log.append({"x": 2.5, "v": np.array([3.0, 4.0]), "i": 4, "b": False, "s": np.float64(3.5), "l": [3, 4]})
+    log.append({"v": np.array([5.0, 6.0]), "late": np.array([[1.0, 2.0], [3.0, 4.0]])})
+    d = log.arrays()
+    assert np.array_equal(d["x"], [1.5, 2.5, np.nan], equal_nan=True)
+    assert np.array_equal(d["v"], [[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+    assert np.array_equal(d["i"], [3.0, 4.0, np.nan], equal_nan=True)
+    assert np.array_equal(d["b"], [1.0, 0.0, np.nan], equal_nan=True)
+    assert np.array_equal(d["s"], [2.5, 3.5, np.nan], equal_nan=True)
+    assert np.array_equal(d["l"], [[1, 2], [3, 4], [np.nan, np.nan]], equal_nan=True)
+    assert d["late"].shape == (3, 2, 2) and np.isnan(d["late"][:2]).all() and d["late"][2, 1, 0] == 3.0
+    with pytest.raises(ValueError, match="shape"):
+        log.append({"v": np.array([1.0, 2.0, 3.0])})
+    with pytest.raises(ValueError, match="shape"):
+        log.append({"x": np.array([1.0, 2.0])})
