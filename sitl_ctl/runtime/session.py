@@ -714,32 +714,33 @@ class Session:
         last not at rest after the timeout. Says so when it has to wait."""
         lim = self.opts.rest
         pipe = self.pipeline
-        state = {"why": "no attitude or position yet", "since": None}
+        why: str | None = "no attitude or position yet"  # what was last not at rest
+        since: float | None = None  # vehicle time the vehicle has been at rest since
 
         def held() -> bool:
+            nonlocal why, since
             if not pipe.ready:
                 return False
             st = pipe.estimator.state(pipe.t_vehicle_s)
             why = fs.not_at_rest(st.v_ned_m_s, st.omega_rad_s, st.q, lim)
-            state["why"] = why
             if why is not None:
-                state["since"] = None
+                since = None
                 return False
-            if state["since"] is None:
-                state["since"] = pipe.t_vehicle_s
-            return pipe.t_vehicle_s - state["since"] >= lim.hold_s
+            if since is None:
+                since = pipe.t_vehicle_s
+            return pipe.t_vehicle_s - since >= lim.hold_s
 
         self._ingest()
         held()
         t0 = pipe.t_vehicle_s
-        if state["why"] is not None:
-            self._notice(f"motors: waiting for the vehicle to come to rest before engaging ({state['why']}); "
+        if why is not None:
+            self._notice(f"motors: waiting for the vehicle to come to rest before engaging ({why}); "
                          f"an engage in motion winds up the adaptive gains (giving up after {lim.timeout_s:g} s)")
         if await self._pace(lim.timeout_s, held):
             waited = pipe.t_vehicle_s - t0 if math.isfinite(t0) else math.nan
             self._notice(f"motors: the vehicle is at rest: engaging (after {waited:.1f} s of vehicle time)")
             return None
-        return state["why"] or f"not at rest for {lim.hold_s:g} s without a break"
+        return why or f"not at rest for {lim.hold_s:g} s without a break"
 
     def _warm_up(self) -> None:
         """One throwaway tick on a copy of the pipeline, so that the first real tick does not
