@@ -569,9 +569,10 @@ def format_table(r: dict) -> str:
     if na(rs) or not rs:
         row("replay of the ArduCopter SITL tlog, 100 Hz", "—", "replay_sitl", "  " + (na(rs) or "not run"))
     else:
-        row(f"replay of the ArduCopter SITL tlog ({rs['log_duration_s']:.0f} s), 100 Hz (median of {rs.get('repeats', 1)})",
+        row(f"replay of the ArduCopter SITL tlog ({rs['log_duration_s']:.0f} s), 100 Hz",
             f"{_fmt(rs.get('realtime_factor'))} × real time", "replay_sitl")
-        row("  per tick, messages included", f"{_fmt(rs.get('per_tick_us'))} µs")
+        row(f"  per tick, messages included (median of {rs.get('repeats', 1)} replays)",
+            f"{_fmt(rs.get('per_tick_us'))} µs")
     su = r.get("startup", {})
     if na(su) or not su:
         row("sitl-ctl --help", "—", "help_s", "  " + (na(su) or "not run"))

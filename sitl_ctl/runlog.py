@@ -33,7 +33,7 @@ the flight). If the process dies before the final ``save`` (SIGKILL, power), ``l
 the partial file instead: at most the last quarter second is lost.
 
 The checkpointed rows then leave memory, so a flight's memory stays flat however long it
-flies: the partial file is the store of every row but the last second's. ``arrays`` and
+flies: the partial file is the store of every row but the last quarter second's. ``arrays`` and
 ``save`` read them back from it (``save`` a few columns at a time, so the final save does not
 need the whole log in memory either), and ``save`` writes the same ``.npz`` as without
 checkpoints. After such a save the log is read back from the saved file (``arrays(keys)``

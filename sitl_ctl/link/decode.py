@@ -185,7 +185,8 @@ class Decoder:
     def _attitude(self, m, _t):
         e = (float(m.roll), float(m.pitch), float(m.yaw))
         w = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
-        if not finite_values(*e, *w) or max(abs(c) for c in e) > 2.0 * math.pi or max(abs(c) for c in w) > _MAX_GYRO_RAD_S:
+        if (not finite_values(*e, *w) or max(abs(c) for c in e) > 2.0 * math.pi
+                or max(abs(c) for c in w) > _MAX_GYRO_RAD_S):
             return None
         return AttitudeSample(self._t_ms(m), euler_to_q(e[0], e[1], e[2]), np.array(w))  # (2.28)
 

@@ -364,7 +364,8 @@ class AnglesEncoder:
     channel (the constants of ``pwm_from_norm`` summed here as it sums them), each PWM
     clamped to 1000..2000 and every other channel "ignore": compiled (``_k_sticks``; with
     the heading and yaw rate from the attitude, ``_k_angles``) for the common case, by
-    those functions themselves (``_encode``) for the rest and where numba is off. tests/test_pipeline_fast.py holds both to the straightforward code bit for bit.
+    those functions themselves (``_encode``) for the rest and where numba is off.
+    tests/test_pipeline_fast.py holds both to the straightforward code bit for bit.
     StickMap guarantees the throttle channel is none of these, so it stays "ignore".
     """
 

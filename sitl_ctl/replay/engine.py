@@ -509,6 +509,13 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
             next_tick_s = next_tick_us / 1e6
 
     for t, msg in reader:
+        if progress is not None and n_msgs >= n_report:
+            n_report = n_msgs + 1024
+            now = time.perf_counter()
+            if now - t_report >= progress_every_s:
+                t_report = now
+                progress({"fraction": reader.position / n_bytes, "messages": n_msgs,
+                          "ticks": produced + tick_errors, "wall_s": now - wall0})
         if type(msg) is HeaderRun:  # types the pipeline drops unread (header_only): counted and timed only
             n_msgs += len(msg)
             for t_h, sysid in zip(msg.t_s, msg.src_systems):
@@ -518,17 +525,8 @@ def replay_file(path: str | Path, *, overrides: Mapping[str, Any] | None = None,
                         ticks_due(t_h)
                     if rate_mode and t_h > t_vehicle_last:
                         t_vehicle_last = t_h
-        else:
-            n_msgs += 1
-        if progress is not None and n_msgs >= n_report:
-            n_report = n_msgs + 1024
-            now = time.perf_counter()
-            if now - t_report >= progress_every_s:
-                t_report = now
-                progress({"fraction": reader.position / n_bytes, "messages": n_msgs,
-                          "ticks": produced + tick_errors, "wall_s": now - wall0})
-        if type(msg) is HeaderRun:
             continue
+        n_msgs += 1
         if msg._header.srcSystem == target:
             n_vehicle += 1
             if rate_mode:
