@@ -262,18 +262,31 @@ class AnchoredReference:
             self._steady = self._table(0.0)
             shift_table(self._steady, self._shift)
 
+    @property
+    def tabled(self) -> bool:
+        """True when the base reference is sampled from its kernel's table (``table_at``)."""
+        return self._table is not None
+
+    def table_at(self, t_s: float):
+        """The anchored table at t, a fresh array (rows: P_d and its derivatives 1..4;
+        column 3: the yaw and its derivatives); only for a tabled base reference."""
+        if self._steady is not None:
+            return self._steady.copy()
+        d = self._table(float(t_s) - self.t0_s)  # a new table per call: shifted in place
+        self._shift_table(d, self._shift)
+        return d
+
+    def sample_of(self, t_s: float, table) -> ReferenceSample:
+        """The sample at t whose arrays are views of ``table_at(t)``'s rows."""
+        return self._sample_from(float(t_s), table)
+
     def sample(self, t_s: float) -> ReferenceSample:
         t = float(t_s)
-        table = self._table
-        if table is None:
+        if self._table is None:
             s = self.base.sample(t - self.t0_s)
             return ReferenceSample(t, s.p + self._dp, s.v, s.a, s.j, s.s,
                                    float(s.yaw_rad) + self._dyaw, s.yaw_rate_rad_s, s.yaw_acc_rad_s2)
-        if self._steady is not None:
-            return self._sample_from(t, self._steady.copy())
-        d = table(t - self.t0_s)  # a new table per call: shifted in place
-        self._shift_table(d, self._shift)
-        return self._sample_from(t, d)
+        return self._sample_from(t, self.table_at(t))
 
 
 # ---------------------------------------------------------------------------------------
@@ -301,27 +314,43 @@ def is_command(msg) -> bool:
 class TickResult:
     """One tick's messages and what produced them. ``row`` (the log row; None from
     ``tick(t, log=False)``) is built when first read, from values the tick captured: a live
-    loop sends the command first and builds the row after, off the input-to-command path."""
+    loop sends the command first and builds the row after, off the input-to-command path.
+    So are ``ref`` and ``out`` after a compiled tick (from its reference table and the law's
+    output record, both the tick's own)."""
 
-    __slots__ = ("messages", "command", "state", "ref", "out", "horizontal_error_m", "_row", "_row_of")
+    __slots__ = ("messages", "command", "state", "horizontal_error_m", "_ref", "_out", "_row", "_row_of")
 
-    def __init__(self, messages: list, row_of, command, state: VehicleState, ref: ReferenceSample,
-                 out: ControlOutput, horizontal_error_m: float) -> None:
+    def __init__(self, messages: list, row_of, command, state: VehicleState, ref, out,
+                 horizontal_error_m: float) -> None:
         self.messages = messages
         self.command = command  # the MAVLink command message (== messages[0])
         self.state = state
-        self.ref = ref
-        self.out = out
+        self._ref = ref  # a ReferenceSample, or (builder, its arguments)
+        self._out = out  # a ControlOutput, or (builder, its arguments)
         self.horizontal_error_m = horizontal_error_m
         self._row = None
         self._row_of = row_of  # (builder, its arguments), or None: no row
+
+    @property
+    def ref(self) -> ReferenceSample:
+        r = self._ref
+        if type(r) is tuple:
+            r = self._ref = r[0](*r[1])
+        return r
+
+    @property
+    def out(self) -> ControlOutput:
+        o = self._out
+        if type(o) is tuple:
+            o = self._out = o[0](*o[1])
+        return o
 
     @property
     def row(self) -> dict | None:
         if self._row_of is not None:
             build, args = self._row_of
             self._row_of = None
-            self._row = build(*args)
+            self._row = build(self.ref, self.out, *args)
         return self._row
 
 
@@ -384,6 +413,7 @@ class Pipeline:
         # (the autopilot estimator takes only SCALED_IMU's gyro for omega, as it always has)
         self._imu_type: str | None = (config.imu if config.imu != "auto" else
                                       "SCALED_IMU" if config.estimator == "autopilot" else None)
+        self._compiled: tuple | None = None  # the steady ticks' compiled call, bound at the engage
         self._bind()
 
     def _bind(self) -> None:
@@ -617,11 +647,16 @@ class Pipeline:
             else:
                 self.reference = AnchoredReference(self.base_reference, state.p_ned_m, yaw_of(state.q), t)
             self._ref_stateful = getattr(self.reference, "stateful", False)
+        else:
+            dt = min(max(t - self.t_prev_s, 0.0), 5.0 * self.period_s)
+            fast = self._compiled
+            if fast is not None and dt > 0.0 and self.controller is fast[1]:
+                return self._tick_compiled(t, state, dt, log)
         ref = (self.reference.advance(t, self.rc, state.q, self.t_vehicle_s) if self._ref_stateful
                else self.reference.sample(t))
         if first:
             self.controller.reset(state, ref)
-        dt = self.period_s if first else min(max(t - self.t_prev_s, 0.0), 5.0 * self.period_s)
+            dt = self.period_s
         alt = self.altitude
         if alt is None:
             thrust_n, p_set = self._thrust_n() if self.mixer is not None else (self._weight_n, math.nan)
@@ -664,18 +699,72 @@ class Pipeline:
             raise TickError(str(exc)) from None
         if alt_extra:
             extra.update(alt_extra)
+        if first:
+            self._compiled = self._bind_compiled()
+        return self._result(t, state, ref, out, msg, extra, pwm, saturated, log)
+
+    def _bind_compiled(self) -> tuple | None:
+        """At the engage: (tick kernel, controller, angles encoder, yaw control, thrust) where
+        the steady ticks can run as one compiled call (``runtime.compiled_tick``: angles output,
+        the pilot's throttle, two-step or four-step, a tabled reference, the compiler on),
+        else None."""
+        if (self.mode is not OutputMode.ANGLES or self.altitude is not None or self._ref_stateful
+                or not isinstance(self.reference, AnchoredReference) or not self.reference.tabled
+                or not self._angles_encoder.compiled):
+            return None
+        from sitl_ctl.control.common import thrust_arg
+        from sitl_ctl.runtime.compiled_tick import TICK_KERNELS
+
+        kernel = TICK_KERNELS.get(type(self.controller))
+        if kernel is None:
+            return None
+        return kernel, self.controller, self._angles_encoder, bool(self.angles.yaw_control), thrust_arg(self._weight_n)
+
+    def _tick_compiled(self, t: float, state: VehicleState, dt: float, log: bool) -> TickResult:
+        """A steady tick's law, finiteness check and angles command in one compiled call
+        (``runtime.compiled_tick``): the same values as the steps ``tick`` takes one by one."""
+        kernel, ctl, enc, has_yaw, thrust = self._compiled
+        d = self.reference.table_at(t)
+        o, invalid, (finite, ok, roll, pitch, yaw_rate, pr, pp, py) = kernel(
+            t, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, d, thrust, ctl._theta, ctl._P, ctl._M,
+            dt, has_yaw, enc._P)
+        # the output and reference records are built when read (TickResult), except where the
+        # controller notes why its input was invalid (its _output) or the Python encoder runs
+        out = ctl._output(t, o) if invalid else (ctl._output, (t, o))
+        ts, tc = self.config.target_system, self.config.target_component
+        if not finite:
+            raise TickError(f"controller output is not finite at t = {t:.3f} s")
+        if ok:
+            msg = enc._message(ts, tc, pr, pp, py if has_yaw else None)
+            extra = {"cmd.roll_rad": roll, "cmd.pitch_rad": pitch, "cmd.yaw_rate_rad_s": yaw_rate}
+        else:  # inputs the compiled encoder does not take: its Python steps encode them or say why
+            if type(out) is tuple:
+                out = ctl._output(t, o)
+            try:
+                msg, extra = out_mod.angles_command(out, state, self.angles, ts, tc, encoder=enc)
+            except CommandError as exc:
+                raise TickError(str(exc)) from None
+        return self._result(t, state, (self.reference.sample_of, (t, d)), out, msg, extra, None, 0.0, log,
+                            d[0].tolist())
+
+    def _result(self, t, state, ref, out, msg, extra, pwm, saturated, log, p_d=None) -> TickResult:
+        """The end of a tick: counted, and its result (the log row's inputs captured now).
+        ``ref`` and ``out`` may be (builder, arguments) (``TickResult``); ``p_d`` (a list
+        that starts with P_d's x and y) is then the reference's position."""
         self.ticks += 1
         self.t_prev_s = t
-        (x_d, y_d, _), (x, y, _) = ref.p.tolist(), state.p_ned_m.tolist()
-        err_h = math.hypot(x_d - x, y_d - y)
+        if p_d is None:
+            p_d = ref.p.tolist()
+        x, y, _ = state.p_ned_m.tolist()
+        err_h = math.hypot(p_d[0] - x, p_d[1] - y)
         # the row's inputs as they are now (the pipeline's own values change with the next
         # message or tick); theta is the controller's copy of its estimates after this step
-        row_of = ((self._row, (t, state, ref, out, extra, msg, pwm, saturated, self.t_vehicle_s,
+        row_of = ((self._row, (t, state, extra, msg, pwm, saturated, self.t_vehicle_s,
                                self.pilot_throttle_us(), getattr(self.controller, "theta", None)))
                   if log else None)
         return TickResult([msg], row_of, msg, state, ref, out, err_h)
 
-    def _row(self, t, state, ref, out, extra, cmd, pwm, saturated, t_vehicle_s, pilot_throttle_us,
+    def _row(self, ref, out, t, state, extra, cmd, pwm, saturated, t_vehicle_s, pilot_throttle_us,
              theta) -> dict[str, Any]:
         row: dict[str, Any] = {
             "t_s": t,

@@ -743,14 +743,16 @@ class Session:
         return why or f"not at rest for {lim.hold_s:g} s without a break"
 
     def _warm_up(self) -> None:
-        """One throwaway tick on a copy of the pipeline, so that the first real tick does not
-        pay numba's compile and first-call costs (~0.5 s): in real time those would be
-        overruns. The copy is discarded; the session's pipeline has not ticked."""
+        """Two throwaway ticks on a copy of the pipeline (the engage, then a steady tick, which
+        may be the compiled one: ``runtime.compiled_tick``), so that the real ticks do not pay
+        numba's compile and first-call costs (~0.5 s): in real time those would be overruns.
+        The copy is discarded; the session's pipeline has not ticked."""
         try:
             scratch = Pipeline(self.pipeline.config)
             for t_rx, m in sorted(self._latest.values(), key=lambda tm: tm[0]):
                 scratch.on_message(t_rx, m)
             scratch.tick(0.0)
+            scratch.tick(scratch.period_s)
         except Exception:
             pass  # the real tick will say what is wrong
 
