@@ -48,3 +48,16 @@ def replay_events(pipeline, events):
         else:
             raise ValueError(f"unknown event kind {kind!r}")
     return produced
+
+
+def assert_same_row(a: dict, b: dict) -> None:
+    """Two log rows with the same keys in the same order, each value of the same type and the
+    same bits (arrays: dtype, shape and values, NaN equal to NaN)."""
+    assert list(a) == list(b)
+    for k in a:
+        va, vb = a[k], b[k]
+        assert type(va) is type(vb), k
+        if isinstance(va, np.ndarray):
+            assert va.dtype == vb.dtype and va.shape == vb.shape and np.array_equal(va, vb, equal_nan=True), k
+        else:
+            assert va == vb or (va != va and vb != vb), k

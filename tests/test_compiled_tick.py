@@ -8,23 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import assert_same_row
 
 from sitl_ctl._jit import JIT_ENABLED
 from sitl_ctl.link.connection import mavlink
 from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, TickError
 
 SITL_LOG = Path(__file__).parent / "data" / "arducopter_sitl_flight.tlog"
-
-
-def _same_row(a: dict, b: dict) -> None:
-    assert list(a) == list(b)
-    for k in a:
-        va, vb = a[k], b[k]
-        assert type(va) is type(vb), k
-        if isinstance(va, np.ndarray):
-            assert va.dtype == vb.dtype and va.shape == vb.shape and np.array_equal(va, vb, equal_nan=True), k
-        else:
-            assert va == vb or (va != va and vb != vb), k
 
 
 def _stepwise(cfg: PipelineConfig) -> Pipeline:
@@ -53,7 +43,7 @@ def _fly_both(msgs, cfg: PipelineConfig, rate_hz: float = 100.0, max_ticks: int 
                 else:
                     b = slow.tick(t_next)
                     assert bytes(a.command.pack(mav_a)) == bytes(b.command.pack(mav_b))
-                    _same_row(a.row, b.row)
+                    assert_same_row(a.row, b.row)
                     assert a.horizontal_error_m == b.horizontal_error_m
                     assert np.array_equal(fast.controller.theta, slow.controller.theta)
                     n += 1

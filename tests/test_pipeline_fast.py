@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import assert_same_row
 
 from sitl_ctl.frames import euler_to_q
 from sitl_ctl.link import encode
@@ -302,17 +303,6 @@ def _ref_row(pipe, res, extra) -> dict:
     return row
 
 
-def _same_row(a: dict, b: dict) -> None:
-    assert list(a) == list(b)
-    for k in a:
-        va, vb = a[k], b[k]
-        assert type(va) is type(vb), k
-        if isinstance(va, np.ndarray):
-            assert va.dtype == vb.dtype and va.shape == vb.shape and np.array_equal(va, vb, equal_nan=True), k
-        else:
-            assert va == vb or (va != va and vb != vb), k
-
-
 def _stream(seconds: float, tmp_path):
     from sitl_ctl.replay.engine import synthetic_tlog
     from sitl_ctl.replay.tlog import TlogReader
@@ -341,7 +331,7 @@ def test_tick_without_a_log_sends_the_same_bytes_and_each_is_the_plain_encoding(
                 assert [getattr(a.command, f"chan{i}_raw") for i in range(1, 19)] == \
                        [getattr(ref, f"chan{i}_raw") for i in range(1, 19)]
                 assert a.row["cmd.roll_rad"] == encode.lean_sticks(a.out.q_d, psi, logged.angles.angle_max_rad)[2]
-                _same_row(a.row, _ref_row(logged, a, {k: a.row[k] for k in
+                assert_same_row(a.row, _ref_row(logged, a, {k: a.row[k] for k in
                                                       ("cmd.roll_rad", "cmd.pitch_rad", "cmd.yaw_rate_rad_s")}))
                 assert a.horizontal_error_m == float(math.hypot(*(a.ref.p[:2] - a.state.p_ned_m[:2])))
                 n += 1

@@ -27,39 +27,42 @@ __all__ = ["TICK_KERNELS", "angles_command_of"]
 
 
 @jit
-def angles_command_of(q_d, omega_cmd, torque, q, has_yaw, encP):
-    """(finite, ok, roll_rad, pitch_rad, yaw_rate, pwm_roll, pwm_pitch, pwm_yaw) of a law's
-    command: ``finite`` as the pipeline's ``_all_finite`` of Q_d, omega_cmd and the torque;
-    then ``_k_angles`` (``ok`` False: the encoder refuses these inputs)."""
+def angles_command_of(o, q, has_yaw, encP):
+    """(invalid input, finite, ok, roll_rad, pitch_rad, yaw_rate, pwm_roll, pwm_pitch, pwm_yaw)
+    of a law's output record ``o`` (its command omega_alpha, (4.106)): ``finite`` as the
+    pipeline's ``_all_finite`` of Q_d, omega_alpha and the torque, then ``_k_angles`` (``ok``
+    False: the encoder refuses these inputs)."""
+    r = record_of(o)
+    q_d, omega_cmd, torque = r.q_d, r.omega_alpha, r.torque_nm
+    invalid = r.invalid_input != 0.0
     finite = True
     for i in range(4):
         finite = finite and math.isfinite(q_d[i])
     for i in range(3):
         finite = finite and math.isfinite(omega_cmd[i]) and math.isfinite(torque[i])
     if not finite:
-        return False, False, 0.0, 0.0, 0.0, 0, 0, 0
+        return invalid, False, False, 0.0, 0.0, 0.0, 0, 0, 0
     ok, roll, pitch, yaw_rate, pr, pp, py = _k_angles(q_d, q, omega_cmd, has_yaw, encP)
-    return True, ok, roll, pitch, yaw_rate, pr, pp, py
+    return invalid, True, ok, roll, pitch, yaw_rate, pr, pp, py
 
+
+# The reference table d as a law kernel's arguments: P_d and its derivatives 1..4 (rows 0..4,
+# columns 0..2), then yaw, its rate and acceleration (column 3).
 
 @jit
 def two_step_angles_tick(t, p, v, q, w, d, thrust_n, theta, P, M, dt, has_yaw, encP):
-    """``two_step_kernel`` on the table ``d``, then ``angles_command_of``: (record, invalid
-    input, command)."""
+    """``two_step_kernel`` on the table ``d``: (its record, ``angles_command_of`` it)."""
     o = two_step_kernel(t, p, v, q, w, d[0, :3], d[1, :3], d[2, :3], d[3, :3], d[4, :3], d[0, 3], d[1, 3], d[2, 3],
                         thrust_n, theta, P, M, dt)
-    r = record_of(o)
-    return o, r.invalid_input != 0.0, angles_command_of(r.q_d, r.omega_alpha, r.torque_nm, q, has_yaw, encP)
+    return o, angles_command_of(o, q, has_yaw, encP)
 
 
 @jit
 def four_step_angles_tick(t, p, v, q, w, d, thrust_n, theta, P, M, dt, has_yaw, encP):
-    """``four_step_kernel`` on the table ``d``, then ``angles_command_of``: (record, invalid
-    input, command)."""
+    """``four_step_kernel`` on the table ``d``: (its record, ``angles_command_of`` it)."""
     o = four_step_kernel(t, p, v, q, w, d[0, :3], d[1, :3], d[2, :3], d[3, :3], d[4, :3], d[0, 3], d[1, 3], d[2, 3],
                          thrust_n, theta, P, M, dt)
-    r = record_of(o)
-    return o, r.invalid_input != 0.0, angles_command_of(r.q_d, r.omega_alpha, r.torque_nm, q, has_yaw, encP)
+    return o, angles_command_of(o, q, has_yaw, encP)
 
 
 # controller class -> its compiled tick (the two laws whose command is omega_alpha, (4.106))

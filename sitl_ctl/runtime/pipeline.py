@@ -333,16 +333,12 @@ class TickResult:
 
     @property
     def ref(self) -> ReferenceSample:
-        r = self._ref
-        if type(r) is tuple:
-            r = self._ref = r[0](*r[1])
+        r = self._ref = _built(self._ref)
         return r
 
     @property
     def out(self) -> ControlOutput:
-        o = self._out
-        if type(o) is tuple:
-            o = self._out = o[0](*o[1])
+        o = self._out = _built(self._out)
         return o
 
     @property
@@ -725,7 +721,7 @@ class Pipeline:
         (``runtime.compiled_tick``): the same values as the steps ``tick`` takes one by one."""
         kernel, ctl, enc, has_yaw, thrust = self._compiled
         d = self.reference.table_at(t)
-        o, invalid, (finite, ok, roll, pitch, yaw_rate, pr, pp, py) = kernel(
+        o, (invalid, finite, ok, roll, pitch, yaw_rate, pr, pp, py) = kernel(
             t, state.p_ned_m, state.v_ned_m_s, state.q, state.omega_rad_s, d, thrust, ctl._theta, ctl._P, ctl._M,
             dt, has_yaw, enc._P)
         # the output and reference records are built when read (TickResult), except where the
@@ -818,6 +814,11 @@ def _all_finite(*arrays) -> bool:
         vals += (a.tolist() if type(a) is np.ndarray and a.ndim == 1 else
                  np.asarray(a, dtype=float).ravel().tolist())
     return finite_values(*vals)
+
+
+def _built(x):
+    """``x``, or what its (builder, arguments) build."""
+    return x[0](*x[1]) if type(x) is tuple else x
 
 
 def _ignore(_r) -> None:
