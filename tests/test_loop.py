@@ -136,3 +136,26 @@ def test_pipeline_is_a_pure_function_of_its_inputs():
 
     a, b = run(), run()
     assert a == b and len(a) == 60
+
+
+def test_frozen_heap_freezes_what_is_alive_and_unfreezes_after():
+    """Inside the block what was alive at its start is out of the collector's reach (and a
+    collection still frees the block's own cycles); after it, nothing stays frozen."""
+    import gc
+    import weakref
+
+    from sitl_ctl.runtime.loop import frozen_heap
+
+    class Node:
+        pass
+
+    assert gc.get_freeze_count() == 0
+    with frozen_heap():
+        assert gc.get_freeze_count() > 1000  # the imports, at least
+        a = Node()
+        a.self = a  # a cycle made inside the block, then dropped
+        ref = weakref.ref(a)
+        del a
+        gc.collect()
+        assert ref() is None
+    assert gc.get_freeze_count() == 0

@@ -63,7 +63,7 @@ from sitl_ctl.runlog import RunLog
 from sitl_ctl.runtime import failsafe as fs
 from sitl_ctl.runtime.ending import (EXIT_CODES, EXIT_FAILSAFE, EXIT_INTERRUPTED, EXIT_NOT_STARTED,  # noqa: F401
                                      EXIT_OK, EndReason)
-from sitl_ctl.runtime.loop import LockstepTicker, WallClockTicker, realtime_priority
+from sitl_ctl.runtime.loop import LockstepTicker, WallClockTicker, frozen_heap, realtime_priority
 from sitl_ctl.runtime.outputs import OutputError, OutputMode, check_rates_allowed
 from sitl_ctl.runtime.pipeline import Pipeline, PipelineConfig, TickError
 
@@ -653,14 +653,15 @@ class Session:
                 with _speak_if_slow(self._notice, "compiling the controller and estimator kernels (first run "
                                                   "after an install; cached afterwards)"):
                     self._warm_up()
-                if self.link.vehicle.is_px4 and not self.cfg.dry_run:
-                    await self._enter_offboard()
-                if self._servo_restore:
-                    await self._take_motors()
-                with realtime_priority(self.opts.realtime) as rt:
-                    self.preflight["realtime"] = rt.active if not rt.error else rt.error
-                    self._start_watchdog()
-                    await self._control()
+                with frozen_heap():  # (its one full collection before PX4's OFFBOARD stream starts)
+                    if self.link.vehicle.is_px4 and not self.cfg.dry_run:
+                        await self._enter_offboard()
+                    if self._servo_restore:
+                        await self._take_motors()
+                    with realtime_priority(self.opts.realtime) as rt:
+                        self.preflight["realtime"] = rt.active if not rt.error else rt.error
+                        self._start_watchdog()
+                        await self._control()
         except Exception as exc:  # anything unforeseen still releases and closes
             from sitl_ctl.link.connection import LinkError
 
