@@ -76,6 +76,17 @@ def test_compiled_tick_is_the_stepwise_tick_bit_for_bit(synthetic, controller, t
 
 
 @pytest.mark.skipif(not JIT_ENABLED, reason="the compiled tick is bound only with the compiler on")
+@pytest.mark.parametrize("kw", [{"estimator": "ecf", "mag_year": 2024.0}, {"yaw_mode": "thesis"},
+                                {"gains": "4step-sampled", "controller": "four-step", "max_tilt_deg": 10.0}])
+def test_compiled_tick_with_the_ecf_and_other_options(synthetic, kw):
+    """Whatever the estimator (the thesis's ECF on the IMU and GPS), the yaw mode and the
+    tilt limit: the same bytes and rows as step by step."""
+    cfg = PipelineConfig(**{"controller": "two-step", "trajectory": "circle", **kw})
+    fast, slow, n, errors = _fly_both(synthetic, cfg)
+    assert fast._compiled is not None and n >= 500 and errors == 0
+
+
+@pytest.mark.skipif(not JIT_ENABLED, reason="the compiled tick is bound only with the compiler on")
 def test_compiled_tick_on_the_real_arducopter_log():
     from sitl_ctl.replay.tlog import TlogReader
 
