@@ -752,8 +752,8 @@ class Session:
             scratch = Pipeline(self.pipeline.config)
             for t_rx, m in sorted(self._latest.values(), key=lambda tm: tm[0]):
                 scratch.on_message(t_rx, m)
-            scratch.tick(0.0)
-            scratch.tick(scratch.period_s)
+            for k in range(2):
+                scratch.tick(k * scratch.period_s).row  # the row's kernels too (q_to_euler)
         except Exception:
             pass  # the real tick will say what is wrong
 
