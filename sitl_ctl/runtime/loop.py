@@ -385,21 +385,20 @@ class realtime_priority:
 class frozen_heap:
     """``with frozen_heap():`` runs the block with everything alive at its start (the imports,
     numba's compiled kernels, the link's and the log's buffers: a few hundred thousand
-    objects) frozen out of the garbage collector (``gc.freeze``), after one full collection;
-    unfrozen after.
+    objects) frozen out of the garbage collector (``gc.freeze``); unfrozen after.
 
     The collector's older generations are otherwise walked whole from time to time: with
     numba loaded a full collection takes tens of milliseconds, the middle one a few, both
     longer than a control period at 400 Hz. Frozen, a collection walks only what the flight
     has allocated since, and the loop's own garbage (one tick's records) is freed by
-    reference counting as it goes. The one full collection is paid here, before the first
-    tick.
+    reference counting as it goes. No collection is made first: it would stop the process
+    (and a vehicle simulated in one of its threads) for as long, and what garbage is frozen
+    with the rest is collected after the block.
     """
 
     def __enter__(self) -> "frozen_heap":
         import gc
 
-        gc.collect()
         gc.freeze()
         return self
 

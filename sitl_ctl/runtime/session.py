@@ -653,7 +653,7 @@ class Session:
                 with _speak_if_slow(self._notice, "compiling the controller and estimator kernels (first run "
                                                   "after an install; cached afterwards)"):
                     self._warm_up()
-                with frozen_heap():  # (its one full collection before PX4's OFFBOARD stream starts)
+                with frozen_heap():
                     if self.link.vehicle.is_px4 and not self.cfg.dry_run:
                         await self._enter_offboard()
                     if self._servo_restore:
