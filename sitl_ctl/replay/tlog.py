@@ -331,8 +331,9 @@ class TlogReader:
         header_of, bare = self._header_of, self._bare
         raw_buf = self.buf
         runs = self.header_runs and bool(bare)
-        bare_tab = np.zeros(extra.shape[0], dtype=bool)
-        bare_tab[list(bare)] = True
+        if runs:  # message id -> header only
+            bare_tab = np.zeros(extra.shape[0], dtype=bool)
+            bare_tab[list(bare)] = True
         try:
             while state[_S_DONE] == 0:
                 k = _k_scan(buf, extra, want, counts, state, prm, *o)

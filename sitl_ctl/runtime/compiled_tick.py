@@ -46,9 +46,6 @@ def angles_command_of(o, q, has_yaw, encP):
     return invalid, True, ok, roll, pitch, yaw_rate, pr, pp, py
 
 
-# The reference table d as a law kernel's arguments: P_d and its derivatives 1..4 (rows 0..4,
-# columns 0..2), then yaw, its rate and acceleration (column 3).
-
 @jit
 def two_step_angles_tick(t, p, v, q, w, d, thrust_n, theta, P, M, dt, has_yaw, encP):
     """``two_step_kernel`` on the table ``d``: (its record, ``angles_command_of`` it)."""

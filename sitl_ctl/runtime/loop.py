@@ -50,6 +50,7 @@ tests, on wall-clock flights.
 from __future__ import annotations
 
 import ctypes
+import gc
 import math
 import os
 import struct
@@ -397,14 +398,10 @@ class frozen_heap:
     """
 
     def __enter__(self) -> "frozen_heap":
-        import gc
-
         gc.freeze()
         return self
 
     def __exit__(self, *exc) -> None:
-        import gc
-
         gc.unfreeze()
 
 

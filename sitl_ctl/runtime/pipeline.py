@@ -655,7 +655,7 @@ class Pipeline:
             dt = self.period_s
         alt = self.altitude
         if alt is None:
-            thrust_n, p_set = self._thrust_n() if self.mixer is not None else (self._weight_n, math.nan)
+            thrust_n, p_set = self._thrust_n()
         else:
             thrust_n = self._altitude_given(state, ref, dt, first)
         out = self.controller.step(t, state, ref, dt, thrust_n)
@@ -704,7 +704,7 @@ class Pipeline:
         the steady ticks can run as one compiled call (``runtime.compiled_tick``: angles output,
         the pilot's throttle, two-step or four-step, a tabled reference, the compiler on),
         else None."""
-        if (self.mode is not OutputMode.ANGLES or self.altitude is not None or self._ref_stateful
+        if (self.mode is not OutputMode.ANGLES or self.altitude is not None
                 or not isinstance(self.reference, AnchoredReference) or not self.reference.tabled
                 or not self._angles_encoder.compiled):
             return None
