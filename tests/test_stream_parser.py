@@ -81,9 +81,10 @@ def our_parse(chunks, key=None, allow=frozenset()):
 
 
 def state(m) -> str:
-    """Everything a message object holds (repr: NaN equals NaN), its header's too."""
+    """Everything a message object holds (repr: NaN equals NaN), its header's too, and the
+    order its attributes were set in (what ``vars`` and pymavlink's ``to_dict`` walk)."""
     d = {k: (vars(v) if k == "_header" else v) for k, v in vars(m).items()}
-    return f"{type(m).__name__} {sorted(d.items())!r}"
+    return f"{type(m).__name__} {list(d)!r} {list(vars(m._header))!r} {sorted(d.items())!r}"
 
 
 def assert_same(chunks, **kw):

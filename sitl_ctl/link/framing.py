@@ -204,6 +204,29 @@ def _formats(fmt: str) -> list[str]:
     return out
 
 
+def _picker(cls):
+    """A function of the unpacked payload tuple (wire order) that returns the message's
+    fields in its constructor's order, as ``MAVLink.decode`` shapes them: an array field as
+    a list, a text field (one bytes item) with its trailing NULs stripped. Written out per
+    class once (as ``dataclasses`` writes its ``__init__``): one tuple display a frame."""
+    lengths, orders = list(cls.lengths), tuple(cls.orders)
+    items = cls.unpacker.unpack(bytes(cls.unpacker.size))  # the item kinds (bytes or numbers)
+    flat = sum(lengths) == len(lengths)
+    exprs = []
+    for order in orders:
+        tip = order if flat else sum(lengths[:order])
+        n = 1 if flat else lengths[order]
+        if isinstance(items[tip], bytes):
+            exprs.append(f"t[{tip}].rstrip(NUL)")
+        elif n == 1:
+            exprs.append(f"t[{tip}]")
+        else:
+            exprs.append(f"list(t[{tip}:{tip + n}])")
+    env: dict = {"NUL": b"\x00"}
+    exec(f"def pick(t):\n    return ({', '.join(exprs)},)\n", env)  # noqa: S102 -- from the class's own tables
+    return env["pick"]
+
+
 class FrameDecoder:
     """Frame bytes -> pymavlink message, field for field what ``MAVLink.decode`` builds."""
 
@@ -213,19 +236,13 @@ class FrameDecoder:
         self._plans: dict[int, tuple] = {}
 
     def plan(self, msgid: int) -> tuple:
+        """(class, its unpacker, payload size, field picker, the zero padding of each trimmed
+        payload length) of a message id, made at its first frame."""
         p = self._plans.get(msgid)
         if p is None:
             cls = self.d.mavlink_map[msgid]
-            lengths = list(cls.lengths)
-            orders = tuple(cls.orders)
-            if sum(lengths) == len(lengths):  # no arrays: a permutation of the unpacked tuple
-                layout = None
-                pick = operator.itemgetter(*orders) if len(orders) > 1 else (lambda t, i=orders[0]: (t[i],))
-            else:  # (start, length) per field in declaration order
-                layout = [(sum(lengths[:order]), lengths[order]) for order in orders]
-                pick = None
-            has_bytes = any(fmt.endswith("s") for fmt in _formats(cls.unpacker.format))
-            p = (cls, cls.unpacker, cls.unpacker.size, pick, layout, has_bytes)
+            size = cls.unpacker.size
+            p = (cls, cls.unpacker, size, _picker(cls), [bytes(size - n) for n in range(size)])
             self._plans[msgid] = p
         return p
 
@@ -235,22 +252,13 @@ class FrameDecoder:
             msgid = (buf[start + 5] if hdr == HEADER_V1 else
                      buf[start + 7] | (buf[start + 8] << 8) | (buf[start + 9] << 16))
         p = self._plans.get(msgid)
-        cls, unpacker, csize, pick, layout, has_bytes = p if p is not None else self.plan(msgid)
+        cls, unpacker, csize, pick, pads = p if p is not None else self.plan(msgid)
         p0 = start + hdr
         if plen >= csize:
             t = unpacker.unpack_from(buf, p0)
         else:  # MAVLink 2 trims trailing zero bytes of the payload: pad them back
-            t = unpacker.unpack(bytes(buf[p0:p0 + plen]) + bytes(csize - plen))
-        if layout is None:
-            fields = pick(t)
-        else:
-            fields = []
-            for tip, L in layout:
-                f = t[tip]
-                fields.append(f if L == 1 or isinstance(f, bytes) else list(t[tip:tip + L]))
-        if has_bytes:
-            fields = [f.rstrip(b"\x00") if isinstance(f, bytes) else f for f in fields]
-        m = cls(*fields)
+            t = unpacker.unpack(bytes(buf[p0:p0 + plen]) + pads[plen])
+        m = cls(*pick(t))
         h = m._header  # the constructor made MAVLink_header(msgid); fill in the rest
         h.mlen = plen
         if hdr == HEADER_V2:
