@@ -278,6 +278,10 @@ def bench_tick(n: int, rate_hz: float = 100.0) -> dict[str, Any]:
         ref.parse_buffer(data)
         ref_ns.append(perf() - a)
     out["pymavlink_parse_median_us"] = round(float(np.median(ref_ns)) / 1e3, 2) if ref_ns else None
+    # the whole tick in units of that parse: a figure that moves with the code, not with the
+    # host (the same code's microseconds differ between machines and between hours of one)
+    if ref_ns and out.get("median_us"):
+        out["per_pymavlink_parse"] = round(out["median_us"] / out["pymavlink_parse_median_us"], 2)
     return out
 
 
@@ -543,6 +547,7 @@ def format_table(r: dict) -> str:
         row("  parse / on_message / tick / pack", " / ".join(_fmt(pm.get(k)) for k in ("parse", "on_message", "tick", "encode")) + " µs")
         row("  the log row, built after the send", f"{_fmt(pm.get('row'))} µs")
         row("  pymavlink parse, same bytes, back to back", f"{_fmt(t.get('pymavlink_parse_median_us'))} µs")
+        row("  whole tick / that parse (the host's speed out)", f"{_fmt(t.get('per_pymavlink_parse'), 2)}")
     s = r.get("sim", {})
     for mode in ("sampled", "continuous"):
         v = s.get(mode, {}) if not na(s) else s
