@@ -258,11 +258,18 @@ def _run(session, monkeypatch, during=None):
     return asyncio.run(main())
 
 
+async def _ticks(sess, n):
+    """Until the session has run ``n`` ticks; an error if it ends first (not a hang)."""
+    while sess.ticks < n:
+        if sess.phase is Phase.DONE or sess.end_reason is not None:
+            raise AssertionError(f"the session ended after {sess.ticks} of {n} ticks: {sess.end_reason} {sess.detail}")
+        await asyncio.sleep(0.01)
+
+
 def _after_ticks(n, act):
     """A ``during`` for _run: once the session has run ``n`` ticks, call ``act()``."""
     async def during(sess):
-        while sess.ticks < n:
-            await asyncio.sleep(0.01)
+        await _ticks(sess, n)
         act()
 
     return during
@@ -310,13 +317,16 @@ def test_switch_engages_and_disengages(stub, tmp_path, monkeypatch):
     s = _session(stub, tmp_path, engage_now=False, duration_s=30.0, engage_timeout_s=20.0)
 
     async def pilot(sess):
-        while sess.phase != Phase.WAIT:
-            await asyncio.sleep(0.01)
-        await asyncio.sleep(0.3)
-        assert sess.ticks == 0  # not engaged while the switch is low
+        while sess.phase != Phase.WAIT or not math.isfinite(sess.t_vehicle_s):
+            await asyncio.sleep(0.001)
+        # 0.3 s of the vehicle's time, not the wall's: in lockstep the session paces the
+        # wait as fast as the stub steps, tens of times real time on a fast machine
+        t_wait = sess.t_vehicle_s
+        while sess.t_vehicle_s < t_wait + 0.3:
+            await asyncio.sleep(0.001)
+        assert sess.phase == Phase.WAIT and sess.ticks == 0  # not engaged while the switch is low
         stub.rc_pilot[6] = 1900  # engage
-        while sess.ticks < 30:
-            await asyncio.sleep(0.01)
+        await _ticks(sess, 30)
         stub.rc_pilot[6] = 1000  # take it back
 
     res = _run(s, monkeypatch, pilot)
@@ -427,3 +437,50 @@ def test_lockstep_release_is_bounded_in_wall_time(tmp_path):
     assert time.monotonic() - t0 < 0.8 + 3.0  # the bound, plus scheduling slack on a loaded machine
     assert sent and sent[0].get_type() == "RC_CHANNELS_OVERRIDE" and "wall-time bound" in s.detail
     assert [getattr(sent[0], f"chan{i}_raw") for i in (1, 2, 3, 4)] == [0, 0, 65535, 0]
+
+
+@pytest.mark.integration
+def test_what_piled_up_during_the_warm_up_is_taken_in_before_the_first_period(tmp_path, monkeypatch):
+    """A first run compiles in the warm-up for seconds while the vehicle streams on: more
+    than one bounded read of the link. All of it is parsed before the control grid starts,
+    not in the first period. Here the read is cut to 2 KiB and the warm-up made 1 s longer,
+    against the embedded vehicle streaming on the wall clock at 400 Hz."""
+    from sitl_ctl.link import connection
+    from sitl_ctl.runtime.loop import WallClockTicker
+    from sitl_ctl.sim.vehicle import EmbeddedVehicle, VehicleConfig
+
+    monkeypatch.setattr(connection, "_READ_CHUNK", 2048)
+    seen = {"before_grid": 0, "in_first_period": 0, "grid": False, "ticked": False}
+    warm_up, ingest, start = Session._warm_up, Session._ingest, WallClockTicker.start
+
+    def slow_warm_up(self):
+        warm_up(self)
+        time.sleep(1.0)  # as a first run's compile: the vehicle streams on
+
+    def counted_ingest(self):
+        n = ingest(self)
+        if self.phase is Phase.CONTROL and not seen["ticked"]:
+            seen["in_first_period" if seen["grid"] else "before_grid"] += n
+        return n
+
+    def started(self, *a, **k):
+        seen["grid"] = True
+        return start(self, *a, **k)
+
+    def first_tick(sess, res):
+        seen["ticked"] = True
+
+    monkeypatch.setattr(Session, "_warm_up", slow_warm_up)
+    monkeypatch.setattr(Session, "_ingest", counted_ingest)
+    monkeypatch.setattr(WallClockTicker, "start", started)
+    veh = EmbeddedVehicle(VehicleConfig(listen="tcpin:127.0.0.1:0", start_mode="ALT_HOLD"), mode="thread").start()
+    try:
+        cfg = PipelineConfig(controller="two-step", trajectory="hover", time_base="wall", rate_hz=400.0)
+        opts = SessionOptions(url=veh.url, pipeline=cfg, log_dir=tmp_path / "log", engage_now=True, set_mode=True,
+                              duration_s=0.5, stream_check_s=0.5, tick_hook=first_tick)
+        res = asyncio.run(Session(opts).run())
+    finally:
+        veh.stop()
+    assert res.end_reason == "duration", res.detail
+    # a second of streams (several reads' worth) before the grid; a period's few messages after
+    assert seen["before_grid"] > 200 and seen["in_first_period"] < 50, seen

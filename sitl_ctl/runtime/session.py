@@ -75,6 +75,9 @@ __all__ = ["Session", "SessionOptions", "SessionResult", "Phase", "EndReason", "
 # What a session writes into its log directory; a directory holding any of them is a flight.
 LOG_FILES = ("flight.tlog", "controller.npz", "controller.npz.partial", "session.json")
 CHECKPOINT_S = 0.25  # rows of the run log held in memory between two writes to its partial file
+# Reads of the link before the control grid starts (Session._drain_backlog): up to 64 KiB each,
+# 4 MiB in all, minutes of an autopilot's streams.
+_BACKLOG_READS = 64
 
 
 def claim_log_dir(path: Path, overwrite: bool = False) -> Path:
@@ -275,10 +278,11 @@ class Session:
             self.end_reason = reason
             self.detail = detail
 
-    def _ingest(self) -> None:
-        """Drain the link and feed every message, in order, to the pipeline and monitors."""
+    def _ingest(self) -> int:
+        """Drain the link and feed every message, in order, to the pipeline and monitors;
+        returns how many arrived (one read of the link: a stream read is bounded)."""
         if self.link is None or self.link.closed:
-            return
+            return 0
         with self._tx_lock:
             received = self.link.recv_nonblocking()
         for t_rx, msg in received:
@@ -330,6 +334,19 @@ class Session:
         if self.lockstep and self.ticker is not None and self.t_vehicle_s > self._vt_notified:
             self._vt_notified = self.t_vehicle_s
             self.ticker.notify()
+        return len(received)
+
+    def _drain_backlog(self) -> None:
+        """Take in, before the control grid starts, everything the vehicle streamed during the
+        warm-up. A first run after an install compiles for seconds, and the stream piles up
+        more than one bounded read of the link holds. Left in the socket, it would be parsed
+        in the loop's first periods instead: a first tick ~10 ms late (overruns at 400 Hz), and
+        RC_CHANNELS reports older than our first command read after it, where they use up the
+        foreign-override watch's grace and can end the session as foreign control. The bound
+        on the reads stops a link that delivers faster than we parse."""
+        for _ in range(_BACKLOG_READS):
+            if not self._ingest():
+                return
 
     def _send(self, msg, t_wall_s: float | None = None) -> None:
         with self._tx_lock:
@@ -791,7 +808,7 @@ class Session:
         if not self.cfg.dry_run:
             self._foreign = fs.foreign_control_watch(self.cfg.output, self.link.vehicle.autopilot)
         checks = self._failsafes()
-        self._ingest()  # drain what piled up during the warm-up before the grid starts
+        self._drain_backlog()
         ticker.start()
         vt_sent = -math.inf  # lockstep: vehicle time when our last tick message went out
         while self.end_reason is None:
