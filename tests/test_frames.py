@@ -72,7 +72,8 @@ def test_euler_rows_equal_per_row_2_29(rng):
     q[0] = [math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0]  # pitch +90 deg: asin's argument at its clip
     rows = F.q_to_euler_rows(q)
     assert rows.shape == (300, 3)
-    np.testing.assert_allclose(rows, [F.q_to_euler(r) for r in q], rtol=0, atol=1e-15)
+    # bit for bit, on any CPU (numpy's vectorised arctan2/arcsin differ in the last bit on some)
+    assert rows.tobytes() == np.array([F.q_to_euler(r) for r in q]).tobytes()
 
 
 def test_error_definition_4_7(rng):
