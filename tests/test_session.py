@@ -482,5 +482,6 @@ def test_what_piled_up_during_the_warm_up_is_taken_in_before_the_first_period(tm
     finally:
         veh.stop()
     assert res.end_reason == "duration", res.detail
-    # a second of streams (several reads' worth) before the grid; a period's few messages after
-    assert seen["before_grid"] > 200 and seen["in_first_period"] < 50, seen
+    # a second of streams (several reads' worth) before the grid; after it, only what arrived
+    # until the first tick (a few messages a period; a stalled host's tens, not the backlog)
+    assert seen["before_grid"] > 200 and seen["in_first_period"] < seen["before_grid"] / 4, seen
