@@ -47,6 +47,25 @@ def test_a_single_odd_report_is_forgiven_and_recent_commands_count():
     assert w.seen(_rc(1700, 1500, 1500, 1500)) is None
 
 
+def test_a_release_by_another_gcs_is_named_as_one():
+    """Back at the value RC1 read before our first command (a GCS sending 0, release, on it,
+    as MAVProxy's rc module does on every channel it was not given): the reason says so. A
+    foreign value of its own does not get that hint."""
+    w = ForeignOverrideWatch()
+    assert w.seen(_rc(1500, 1500, 1000, 1500)) is None  # before engage: the radio's values
+    w.sent([1460, 1490, 0, 1500, 0, 0, 0, 0])
+    assert w.seen(_rc(1460, 1490, 1000, 1500)) is None  # ours: armed
+    said = [w.seen(_rc(1500, 1490, 1000, 1500)) for _ in range(3)]
+    assert said[:2] == [None, None] and "RC1" in said[2] and "before our first command" in said[2]
+    assert "rc all -1" in said[2]
+    w = ForeignOverrideWatch()
+    w.seen(_rc(1500, 1500, 1000, 1500))
+    w.sent([1460, 1490, 0, 1500, 0, 0, 0, 0])
+    w.seen(_rc(1460, 1490, 1000, 1500))
+    said = [w.seen(_rc(1900, 1490, 1000, 1500)) for _ in range(3)]
+    assert "RC1" in said[2] and "before our first command" not in said[2]
+
+
 def test_two_senders_taking_turns_in_the_reports_are_caught():
     w = ForeignOverrideWatch()
     w.sent([1510, 1490, 0, 1500, 0, 0, 0, 0])
@@ -57,9 +76,16 @@ def test_two_senders_taking_turns_in_the_reports_are_caught():
 
 def _fly_beside(veh, intruder, stop: threading.Event, tmp_path, output: str, **opts):
     """A 15 s two-step hover session on ``veh`` (wall clock) while ``intruder`` runs in a
-    thread; the intruder is told to stop and the vehicle stopped on every way out."""
+    thread; the intruder is told to stop and the vehicle stopped on every way out.
+
+    The tracking-error bound is set out of the way: an intruder there before the engage has
+    pushed the vehicle for a while, and the watch then waits out its grace reports first, so
+    with the default 5 m the tracking error could end the session before the watch does
+    (the race seen here in about 1 run of 6). These tests are about the watch."""
     from sitl_ctl.runtime.pipeline import PipelineConfig
     from sitl_ctl.runtime.session import Session, SessionOptions
+
+    opts.setdefault("max_error_m", 100.0)
 
     th = threading.Thread(target=intruder, daemon=True)
     th.start()
@@ -88,7 +114,11 @@ def test_a_second_sender_on_our_channels_ends_the_session(tmp_path):
         with open_link(veh.url, source_system=255, source_component=191) as link:
             while not stop.is_set():
                 link.send(mavlink.MAVLink_rc_channels_override_message(1, 1, 1900, 0, 0, 0, 0, 0, 0, 0))
-                time.sleep(0.005)
+                # 1 kHz: at 200 Hz its value was last before only 1 report in 4-5 in some
+                # runs (the vehicle reports in step with our commands), too few for the
+                # watch's 3 of 5, while it still pushed the vehicle away: the tracking-error
+                # bound ends such a session (_fly_beside sets it out of the way here)
+                time.sleep(0.001)
 
     res = _fly_beside(veh, intruder, stop, tmp_path, "angles")
     assert res.end_reason == EndReason.FOREIGN_CONTROL.value, res.detail
