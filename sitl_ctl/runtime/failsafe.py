@@ -278,7 +278,10 @@ class ForeignOverrideWatch:
     ``reports`` RC_CHANNELS reports with a value that none of our last ``window`` commands
     held (within ``tol_us``) on some channel mean another party is driving it. A window, not
     a run: two senders on one channel take turns in the reports, and a single odd report
-    (one that overtook our newest command) is forgiven."""
+    (one that overtook our newest command) is forgiven. A sender the reports rarely catch
+    (the embedded vehicle reports in step with our commands: a 200 Hz sender showed in 1
+    report of 4-5 in some runs) can stay below the strikes while it still moves the vehicle;
+    the tracking-error bound ends that session instead."""
 
     def __init__(self, channels: Iterable[int] | None = None, window: int = 25, strikes: int = 3,
                  reports: int = 5, grace_reports: int = 10, tol_us: int = 1) -> None:
@@ -290,6 +293,7 @@ class ForeignOverrideWatch:
         self._armed = False
         self._grace = int(grace_reports)
         self._recent: deque[bool] = deque(maxlen=int(reports))  # True: a report with a foreign value
+        self._before: tuple[int, ...] = ()  # the newest report before our first command
 
     def sent(self, chans_us: Sequence[int]) -> None:
         """Our RC_CHANNELS_OVERRIDE values, channel 1 first."""
@@ -314,6 +318,7 @@ class ForeignOverrideWatch:
     def seen(self, rc_us: Sequence[int]) -> str | None:
         """One RC_CHANNELS report (channel 1 first); the reason to release, or None."""
         if not self._sent:
+            self._before = tuple(rc_us)
             return None
         foreign = [(ch, rc_us[ch - 1]) for ch in self.channels
                    if len(rc_us) >= ch and not self._ours(ch, rc_us[ch - 1])]
@@ -326,8 +331,15 @@ class ForeignOverrideWatch:
             return None
         ch, v = foreign[0]
         mine = sorted({s[ch - 1] for s in self._sent if len(s) >= ch and s[ch - 1] in _DRIVEN})
-        return (f"another party overrides RC{ch}: the vehicle applies {v} us, our last commands held "
-                f"{mine[0]}-{mine[-1]} us (a second controller, a GCS joystick or forged messages)")
+        why = (f"another party overrides RC{ch}: the vehicle applies {v} us, our last commands held "
+               f"{mine[0]}-{mine[-1]} us (a second controller, a GCS joystick or forged messages)")
+        if len(self._before) >= ch and self._before[ch - 1] == v:
+            # the value from before our override: a release (0 on channels 1-8) gives it back,
+            # as MAVProxy's rc module sends on every channel it was not given, at 10 Hz
+            why += (f"; RC{ch} read {v} us before our first command too: if that is the radio's, another GCS "
+                    "releases the channel (MAVProxy's 'rc' sends 0, release, on every channel it was not "
+                    "given: 'rc all -1' there first)")
+        return why
 
 
 class ForeignTargetWatch:
