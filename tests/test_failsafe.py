@@ -114,10 +114,9 @@ def test_a_second_sender_on_our_channels_ends_the_session(tmp_path):
         with open_link(veh.url, source_system=255, source_component=191) as link:
             while not stop.is_set():
                 link.send(mavlink.MAVLink_rc_channels_override_message(1, 1, 1900, 0, 0, 0, 0, 0, 0, 0))
-                # 1 kHz: at 200 Hz its value was last before only 1 report in 4-5 in some
-                # runs (the vehicle reports in step with our commands), too few for the
-                # watch's 3 of 5, while it still pushed the vehicle away: the tracking-error
-                # bound ends such a session (_fly_beside sets it out of the way here)
+                # 1 kHz: at 200 Hz its value showed in only 1 report of 4-5 in some runs, too
+                # few for the watch's 3 of 5, while it still pushed the vehicle away: the
+                # tracking-error bound ends such a session (_fly_beside sets it out of the way)
                 time.sleep(0.001)
 
     res = _fly_beside(veh, intruder, stop, tmp_path, "angles")

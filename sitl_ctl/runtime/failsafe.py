@@ -279,9 +279,9 @@ class ForeignOverrideWatch:
     held (within ``tol_us``) on some channel mean another party is driving it. A window, not
     a run: two senders on one channel take turns in the reports, and a single odd report
     (one that overtook our newest command) is forgiven. A sender the reports rarely catch
-    (the embedded vehicle reports in step with our commands: a 200 Hz sender showed in 1
-    report of 4-5 in some runs) can stay below the strikes while it still moves the vehicle;
-    the tracking-error bound ends that session instead."""
+    (against the embedded vehicle a 200 Hz sender showed in only 1 report of 4-5 in some
+    runs) can stay below the strikes while it still moves the vehicle; the tracking-error
+    bound ends that session instead."""
 
     def __init__(self, channels: Iterable[int] | None = None, window: int = 25, strikes: int = 3,
                  reports: int = 5, grace_reports: int = 10, tol_us: int = 1) -> None:
