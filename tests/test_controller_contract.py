@@ -134,3 +134,25 @@ def test_kernels_also_run_without_the_compiler(tmp_path):
         subprocess.run([sys.executable, str(script), str(dest)], env=env, check=True, timeout=600)
         res[jit] = np.load(dest)
     np.testing.assert_allclose(res["1"], res["0"], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_q_and_minus_q_are_one_attitude_to_every_controller(kind):
+    """(2.22): Q and -Q are the same attitude, and an autopilot's Q changes sign with each
+    full turn of yaw. Facing south (yaw 175 deg, where q0 is small) and moving, the command,
+    Q_d and torque must not depend on the sign the estimate came with; with the other sign
+    the two adaptive laws once turned the vehicle away from Q_d (q_e0 < 0)."""
+    from sitl_ctl.frames import euler_to_q
+
+    q = np.asarray(euler_to_q(0.02, -0.03, math.radians(175.0)), float)
+    ref = ReferenceSample.hold(0.0, (0.3, -0.2, -1.0), yaw_rad=math.radians(175.0))
+    outs = []
+    for sign in (1.0, -1.0):
+        ctl = build_controller(kind, VEH)
+        s = _state(p=(0.0, 0.0, -1.0), v=(-0.6, 0.05, -0.2), q=sign * q, w=(0.02, 0.07, -0.02))
+        ctl.reset(s, ref)
+        outs.append([ctl.step(k * 0.01, s, ref, 0.01) for k in range(3)])
+    for a, b in zip(*outs):
+        for f in ("omega_cmd_rad_s", "torque_nm", "mu_d_m_s2"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12, err_msg=f)
+        assert abs(float(np.dot(a.q_d, b.q_d))) == pytest.approx(1.0, abs=1e-12)  # Q_d up to its sign

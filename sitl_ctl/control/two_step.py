@@ -342,6 +342,14 @@ def _law(r, x, theta, P, M):
         ud = da.u_t_dot
     QD = da.q_d
     QDd = da.q_d_dot
+    # Q and -Q are one attitude (2.22). The error (4.7) is taken with the Q in Q_d's
+    # hemisphere (q_e0 >= 0), the short way round: with the other sign the vector part of
+    # Q_e and with it -K_q q_e and W point the long way, and the law turns the vehicle away
+    # from Q_d. An autopilot's Q changes sign with each full turn of yaw (PX4 SIH tilted
+    # past 60 deg within 0.7 s of an engage so).
+    if QD[0] * q0 + QD[1] * q1 + QD[2] * q2 + QD[3] * q3 < 0.0:
+        Q = -Q
+        q0, q1, q2, q3 = -q0, -q1, -q2, -q3
 
     # Q_e = Q_d^-1 ⊙ Q (4.7)
     qe = qerr(QD, Q)
