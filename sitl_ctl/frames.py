@@ -36,6 +36,7 @@ __all__ = [
     "q_from_axis_angle",
     "q_log",
     "q_canonical",
+    "q_nearest",
 ]
 
 Q_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -112,6 +113,18 @@ def q_canonical(q):
         out[2] = -q[2]
         out[3] = -q[3]
     return out
+
+
+@jit
+def q_nearest(q, q_ref):
+    """The sign of Q on ``q_ref``'s side, Q . Q_ref >= 0 (Q and -Q are one attitude, (2.22)):
+    ``q`` itself, or -Q. An error Q_ref^-1 ⊙ Q (4.7) of this Q has q_e0 >= 0, the short way
+    round; with the other sign its vector part points the long way, and a law built on it
+    turns the vehicle away from Q_ref (an autopilot's Q changes sign with each full turn of
+    yaw: PX4 SIH tilted past 60 deg within 0.7 s of an engage so)."""
+    if q_ref[0] * q[0] + q_ref[1] * q[1] + q_ref[2] * q[2] + q_ref[3] * q[3] < 0.0:
+        return -q
+    return q
 
 
 @jit

@@ -90,7 +90,7 @@ from sitl_ctl.control.common import (Derivatives, Inputs, LazyInternals, ThetaIn
                                      record_dtype, record_of, thrust_arg, unit_q, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
-from sitl_ctl.frames import R_ib, qerr, qmul
+from sitl_ctl.frames import R_ib, q_nearest, qerr, qmul
 from sitl_ctl.model.params import VehicleParams
 from sitl_ctl.params import ParamError, from_mapping, require
 from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
@@ -360,10 +360,8 @@ def four_step_law(r, x, theta, P, ext):
     q_d = da.q_d
     w_d = da.omega_d
     w_d_dot = da.omega_d_dot
-    # Q and -Q are one attitude (2.22): the error (4.7) with the Q in Q_d's hemisphere
-    # (q_e0 >= 0), the short way round, as in the two-step law (two_step._law says why)
-    if q_d[0] * q[0] + q_d[1] * q[1] + q_d[2] * q[2] + q_d[3] * q[3] < 0.0:
-        q = -q
+    # the error (4.7) and W on the Q in Q_d's hemisphere (frames.q_nearest)
+    q = q_nearest(q, q_d)
     # Step 3: (4.7), (A.22), (4.44)
     Qe = qerr(q_d, q)
     W = att.W_matrix(u_t, q, Qe)

@@ -77,7 +77,7 @@ from sitl_ctl.control.common import (Derivatives, Inputs, LazyInternals, ThetaIn
                                      record_dtype, record_of, thrust_arg, unit_q, yaw_mode_of)
 from sitl_ctl.control.domain import BAD_RESULT, REASONS, VALID, check_inputs
 from sitl_ctl.control.registry import ControllerKind, ControllerOptions, register
-from sitl_ctl.frames import R_ib, qerr
+from sitl_ctl.frames import R_ib, q_nearest, qerr
 from sitl_ctl.model.params import VehicleParams
 from sitl_ctl.params import ParamError, from_mapping, require
 from sitl_ctl.records import ControlOutput, ReferenceSample, VehicleState
@@ -342,14 +342,9 @@ def _law(r, x, theta, P, M):
         ud = da.u_t_dot
     QD = da.q_d
     QDd = da.q_d_dot
-    # Q and -Q are one attitude (2.22). The error (4.7) is taken with the Q in Q_d's
-    # hemisphere (q_e0 >= 0), the short way round: with the other sign the vector part of
-    # Q_e and with it -K_q q_e and W point the long way, and the law turns the vehicle away
-    # from Q_d. An autopilot's Q changes sign with each full turn of yaw (PX4 SIH tilted
-    # past 60 deg within 0.7 s of an engage so).
-    if QD[0] * q0 + QD[1] * q1 + QD[2] * q2 + QD[3] * q3 < 0.0:
-        Q = -Q
-        q0, q1, q2, q3 = -q0, -q1, -q2, -q3
+    # the error (4.7), its rate, -K_q q_e and W on the Q in Q_d's hemisphere (frames.q_nearest)
+    Q = q_nearest(Q, QD)
+    q0, q1, q2, q3 = Q[0], Q[1], Q[2], Q[3]
 
     # Q_e = Q_d^-1 ⊙ Q (4.7)
     qe = qerr(QD, Q)
