@@ -217,17 +217,18 @@ def q_to_euler(q):
 
 def q_to_euler_rows(q: np.ndarray) -> np.ndarray:
     """(N, 4) -> (N, 3) roll, pitch, yaw of (2.29), for logs and plots: ``q_to_euler`` of
-    each row, the same bits. In scalar math, not numpy's vectorised arctan2/arcsin: on a CPU
-    with AVX-512 those take SIMD paths whose last bit differs from the C library's, and a
-    log's angles would depend on the machine that wrote it."""
-    atan2, asin = math.atan2, math.asin
-    out = []
-    for q0, q1, q2, q3 in np.asarray(q, dtype=float).reshape(-1, 4).tolist():
-        s = 2.0 * (q0 * q2 - q3 * q1)
-        s = 1.0 if s > 1.0 else -1.0 if s < -1.0 else s
-        out.append((atan2(2.0 * (q0 * q1 + q2 * q3), 1.0 - 2.0 * (q1 * q1 + q2 * q2)), asin(s),
-                    atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))))
-    return np.array(out, dtype=float).reshape(-1, 3)
+    each row, the same bits. Not numpy's vectorised arctan2/arcsin: on a CPU with AVX-512
+    those take SIMD paths whose last bit differs from the C library's, and a log's angles
+    would depend on the machine that wrote it."""
+    return _euler_rows(np.ascontiguousarray(np.asarray(q, dtype=float).reshape(-1, 4)))
+
+
+@jit
+def _euler_rows(q):
+    out = np.empty((q.shape[0], 3))
+    for i in range(q.shape[0]):
+        out[i] = q_to_euler(q[i])
+    return out
 
 
 @jit
